@@ -1,0 +1,202 @@
+"""Density volumes: the `Volume` PyTree, trilinear sampling and ray-box intersection.
+
+Conventions (DESIGN.md, stable):
+
+- ``density`` has shape ``(nx, ny, nz)``; index ``[i, j, k]`` is x, y, z.
+- Voxel centres sit at ``bbox_min + (index + 0.5) * voxel_size`` with
+  ``voxel_size = (bbox_max - bbox_min) / shape``.
+- Density is interpolated trilinearly between voxel centres, clamped to the edge
+  value between the outermost centres and the bbox faces (Mitsuba's ``gridvolume``
+  with ``wrap_mode="clamp"`` does the same), and is exactly zero outside the bbox.
+- Extinction ``sigma_t(x) = sigma_scale * density(x)`` (inverse world units);
+  ``albedo`` is a scalar or an RGB triple, ``sigma_s = albedo * sigma_t``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+__all__ = ["Volume", "sample_density", "trilinear", "ray_box", "is_concrete"]
+
+
+def is_concrete(x) -> bool:
+    """True when ``x`` holds actual values (not a tracer inside jit/grad/vmap)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+class Volume(eqx.Module):
+    """A density grid over an axis-aligned box.
+
+    Attributes:
+        density: ``(nx, ny, nz)`` non-negative, finite densities (x, y, z order).
+        bbox_min, bbox_max: ``(3,)`` world-space corners, ``bbox_min < bbox_max``.
+        sigma_scale: extinction per unit density, ``sigma_t = sigma_scale * density``.
+        albedo: scalar or ``(3,)`` RGB single-scattering albedo in ``[0, 1]``.
+
+    Construction checks shapes, finiteness, sign and bbox order whenever the values
+    are concrete (they are skipped for tracers, so a `Volume` can be built inside
+    ``jax.jit`` or differentiated with respect to its density).
+    """
+
+    density: Float[Array, "nx ny nz"]
+    bbox_min: Float[Array, "3"]
+    bbox_max: Float[Array, "3"]
+    sigma_scale: Float[Array, ""]
+    albedo: Float[Array, "..."]
+
+    def __init__(self, density, bbox_min=(-1.0, -1.0, -1.0), bbox_max=(1.0, 1.0, 1.0),
+                 sigma_scale=1.0, albedo=1.0):
+        dens = density if isinstance(density, jax.Array) else jnp.asarray(density)
+        if not jnp.issubdtype(dens.dtype, jnp.floating):
+            dens = dens.astype(jnp.float32)
+        dt = dens.dtype
+        self.density = dens
+        self.bbox_min = jnp.asarray(bbox_min, dtype=dt)
+        self.bbox_max = jnp.asarray(bbox_max, dtype=dt)
+        self.sigma_scale = jnp.asarray(sigma_scale, dtype=dt)
+        self.albedo = jnp.asarray(albedo, dtype=dt)
+
+    def __check_init__(self):
+        if self.density.ndim != 3:
+            raise ValueError(
+                f"Volume(density=...) must have shape (nx, ny, nz); got shape {self.density.shape}"
+            )
+        if min(self.density.shape) < 1:
+            raise ValueError(f"Volume(density=...) has an empty axis: shape {self.density.shape}")
+        for name in ("bbox_min", "bbox_max"):
+            v = getattr(self, name)
+            if v.shape != (3,):
+                raise ValueError(f"Volume({name}=...) must have shape (3,); got {v.shape}")
+        if self.albedo.shape not in ((), (3,)):
+            raise ValueError(
+                "Volume(albedo=...) must be a scalar or an RGB triple;"
+                f" got shape {self.albedo.shape}"
+            )
+        if self.sigma_scale.shape != ():
+            raise ValueError("Volume(sigma_scale=...) must be a scalar")
+        if is_concrete(self.density):
+            d = np.asarray(self.density)
+            if not np.all(np.isfinite(d)):
+                raise ValueError(
+                    f"Volume(density=...) holds {int(np.sum(~np.isfinite(d)))} NaN/Inf values;"
+                    " expected finite densities"
+                )
+            if d.size and d.min() < 0:
+                raise ValueError(
+                    f"Volume(density=...) has negative values (min {float(d.min()):.4g});"
+                    " expected density >= 0"
+                )
+        if is_concrete(self.bbox_min) and is_concrete(self.bbox_max):
+            lo, hi = np.asarray(self.bbox_min), np.asarray(self.bbox_max)
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+                raise ValueError(
+                    f"Volume bbox must be finite with bbox_min < bbox_max on every axis;"
+                    f" got bbox_min={lo.tolist()}, bbox_max={hi.tolist()}"
+                )
+        if is_concrete(self.sigma_scale):
+            s = float(self.sigma_scale)
+            if not (np.isfinite(s) and s >= 0):
+                raise ValueError(f"Volume(sigma_scale={s}) must be finite and >= 0")
+        if is_concrete(self.albedo):
+            a = np.asarray(self.albedo)
+            if not (np.all(np.isfinite(a)) and np.all(a >= 0) and np.all(a <= 1)):
+                raise ValueError(f"Volume(albedo={a.tolist()}) must lie in [0, 1]")
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.density.shape)
+
+    @property
+    def voxel_size(self) -> Float[Array, "3"]:
+        return (self.bbox_max - self.bbox_min) / jnp.asarray(self.density.shape, self.density.dtype)
+
+    @property
+    def extent(self) -> Float[Array, "3"]:
+        return self.bbox_max - self.bbox_min
+
+    @property
+    def albedo_rgb(self) -> Float[Array, "3"]:
+        return jnp.broadcast_to(self.albedo, (3,))
+
+    def occupied_fraction(self) -> float:
+        return float(jnp.mean(self.density > 0))
+
+    def replace(self, **kw) -> Volume:
+        fields = dict(density=self.density, bbox_min=self.bbox_min, bbox_max=self.bbox_max,
+                      sigma_scale=self.sigma_scale, albedo=self.albedo)
+        fields.update(kw)
+        return Volume(**fields)
+
+    def sigma_t(self, points: Float[Array, "... 3"]) -> Float[Array, "..."]:
+        """Extinction at ``points`` ``(..., 3)``."""
+        return self.sigma_scale * sample_density(self, points)
+
+
+def sample_density(volume: Volume, points: Float[Array, "... 3"]) -> Float[Array, "..."]:
+    """Trilinear density at ``points`` ``(..., 3)``; zero outside the bbox.
+
+    Differentiable in ``points`` (almost everywhere) and in ``volume.density``.
+    """
+    return trilinear(volume.density, volume.bbox_min, volume.bbox_max, points)
+
+
+def ray_box(origins: Float[Array, "... 3"], dirs: Float[Array, "... 3"],
+            bbox_min: Float[Array, "3"], bbox_max: Float[Array, "3"]):
+    """Slab-method ray-box intersection.
+
+    Args:
+        origins, dirs: ``(..., 3)`` ray origins and directions (need not be unit).
+        bbox_min, bbox_max: ``(3,)`` box corners.
+
+    Returns:
+        ``(t_near, t_far)``, each ``(...)``: the ray parameter range inside the box,
+        with ``t_near`` clamped to ``>= 0``. A ray that misses has ``t_far <= t_near``.
+    """
+    tiny = jnp.asarray(1e-30 if dirs.dtype == jnp.float64 else 1e-20, dirs.dtype)
+    safe = jnp.where(jnp.abs(dirs) < tiny, jnp.where(dirs < 0, -tiny, tiny), dirs)
+    inv = 1.0 / safe
+    t0 = (bbox_min - origins) * inv
+    t1 = (bbox_max - origins) * inv
+    tmin = jnp.minimum(t0, t1).max(axis=-1)
+    tmax = jnp.maximum(t0, t1).min(axis=-1)
+    return jnp.maximum(tmin, 0.0), tmax
+
+
+def trilinear(grid: Array, bbox_min: Float[Array, "3"],
+              bbox_max: Float[Array, "3"], points: Float[Array, "... 3"],
+              *, outside_zero: bool = True) -> Array:
+    """Trilinear interpolation of a cell-centred grid with trailing channels.
+
+    The same convention as `sample_density` (centres at ``bbox_min + (i + 0.5) * h``,
+    clamped to the edge values inside the box), generalised to ``grid`` of shape
+    ``(nx, ny, nz, *C)``; outside the box the result is zero when ``outside_zero``,
+    else the clamped edge value.
+    """
+    shape = jnp.asarray(grid.shape[:3])
+    vs = (bbox_max - bbox_min) / shape.astype(points.dtype)
+    u = (points - bbox_min) / vs - 0.5
+    hi = (shape - 1).astype(u.dtype)
+    u = jnp.clip(u, 0.0, hi)
+    i0f = jnp.floor(u)
+    f = u - i0f
+    i0 = i0f.astype(jnp.int32)
+    i1 = jnp.minimum(i0 + 1, shape - 1)
+    nch = grid.ndim - 3
+    def w(a):
+        return a.reshape(a.shape + (1,) * nch)
+    fx, fy, fz = w(f[..., 0]), w(f[..., 1]), w(f[..., 2])
+    x0, y0, z0 = i0[..., 0], i0[..., 1], i0[..., 2]
+    x1, y1, z1 = i1[..., 0], i1[..., 1], i1[..., 2]
+    c00 = grid[x0, y0, z0] * (1 - fx) + grid[x1, y0, z0] * fx
+    c10 = grid[x0, y1, z0] * (1 - fx) + grid[x1, y1, z0] * fx
+    c01 = grid[x0, y0, z1] * (1 - fx) + grid[x1, y0, z1] * fx
+    c11 = grid[x0, y1, z1] * (1 - fx) + grid[x1, y1, z1] * fx
+    val = (c00 * (1 - fy) + c10 * fy) * (1 - fz) + (c01 * (1 - fy) + c11 * fy) * fz
+    if outside_zero:
+        inside = jnp.all((points >= bbox_min) & (points <= bbox_max), axis=-1)
+        val = jnp.where(w(inside), val, jnp.zeros((), val.dtype))
+    return val
