@@ -93,7 +93,9 @@ def sh_basis(dirs: Float[Array, "... 3"], bands: int) -> Float[Array, "... K"]:
     dt = dirs.dtype
     r2 = jnp.sum(dirs * dirs, axis=-1, keepdims=True)
     tiny = jnp.finfo(dt).tiny
-    inv_r = jnp.where(r2 > tiny, jax.lax.rsqrt(jnp.maximum(r2, tiny)), jnp.zeros((), dt))
+    ok = r2 > tiny
+    # Double `where` so neither value nor gradient is NaN at the zero vector.
+    inv_r = jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, r2, jnp.ones((), dt))), jnp.zeros((), dt))
     d = dirs * inv_r
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
     qmm, a, b = _recurrence_constants(bands)
