@@ -281,6 +281,7 @@ _GEN_SCRIPT = textwrap.dedent(
     g.name = "levelset"; grids.append(g)
 
     g = vdb.FloatGrid(); g.name = "half"; sparse(g, scale=5.0); inactive_leaves(g, 64)
+    g.fill((48, 0, 0), (63, 15, 7), 0.3, True)  # half-float tile values
     g.saveFloatAsHalf = True; grids.append(g)
 
     g = vdb.FloatGrid(); g.name = "scaled"; sparse(g, n=50)
