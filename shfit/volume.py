@@ -20,7 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-__all__ = ["Volume", "sample_density", "trilinear", "ray_box", "is_concrete"]
+__all__ = [
+    "Volume", "sample_density", "trilinear", "ray_box", "is_concrete", "y_up_to_z_up",
+    "normalized_box", "resampled",
+]
 
 
 def is_concrete(x) -> bool:
@@ -200,3 +203,41 @@ def trilinear(grid: Array, bbox_min: Float[Array, "3"],
         inside = jnp.all((points >= bbox_min) & (points <= bbox_max), axis=-1)
         val = jnp.where(w(inside), val, jnp.zeros((), val.dtype))
     return val
+
+
+def y_up_to_z_up(volume: Volume) -> Volume:
+    """Turn a y-up volume (Houdini, Maya, OpenVDB files) so that its up axis is ``+z``.
+
+    The proper rotation ``(x, y, z) -> (x, -z, y)`` (determinant +1, no mirror): old ``+y``
+    becomes ``+z``, old ``+z`` becomes ``-y``. The density array is permuted and flipped
+    to match, and the box follows.
+    """
+    d = jnp.flip(jnp.transpose(volume.density, (0, 2, 1)), axis=1)
+    lo, hi = volume.bbox_min, volume.bbox_max
+    new_lo = jnp.stack([lo[0], -hi[2], lo[1]])
+    new_hi = jnp.stack([hi[0], -lo[2], hi[1]])
+    return volume.replace(density=d, bbox_min=new_lo, bbox_max=new_hi)
+
+
+def normalized_box(volume: Volume) -> Volume:
+    """The same volume in a box centred at the origin whose longest axis spans [-1, 1].
+
+    Extinction is per unit length, so ``sigma_scale`` is scaled by the same factor to
+    keep every optical depth unchanged.
+    """
+    centre = 0.5 * (volume.bbox_min + volume.bbox_max)
+    scale = 2.0 / jnp.max(volume.extent)
+    return volume.replace(bbox_min=(volume.bbox_min - centre) * scale,
+                          bbox_max=(volume.bbox_max - centre) * scale,
+                          sigma_scale=volume.sigma_scale / scale)
+
+
+def resampled(volume: Volume, longest: int) -> Volume:
+    """The volume resampled (linear filter, area-preserving for downsampling) to
+    ``longest`` voxels along its longest axis, keeping the voxels' aspect."""
+    shape = np.asarray(volume.density.shape, float)
+    new = tuple(max(2, int(round(s * longest / shape.max()))) for s in shape)
+    if new == tuple(volume.density.shape):
+        return volume
+    d = jax.image.resize(volume.density, new, "linear", antialias=True)
+    return volume.replace(density=jnp.maximum(d, 0.0))

@@ -1,0 +1,133 @@
+"""The ``shfit`` command.
+
+``shfit run CONFIG [--out DIR] [--set section.key=value ...]``
+    One experiment: ``DIR/metrics.json``, ``DIR/config.toml`` (resolved),
+    ``DIR/images/<method>.exr`` and ``.png`` (plus ``<method>_flip.png`` error maps), and
+    a summary table on stdout.
+``shfit ablate CONFIG [--sweep section.key=v1,v2,... ...] [--out DIR] [--set ...]``
+    The product of the sweeps (from the flags, else the config's ``[ablate] sweep``
+    table), one ``DIR/results.jsonl`` line per finished run, resumable; then plots in
+    ``DIR/plots/``.
+
+Exit status: 0 on success, 2 on bad input (one line on stderr, no traceback), 1 on an
+internal error (set ``SHFIT_DEBUG=1`` for the traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import traceback
+
+__all__ = ["main", "build_parser"]
+
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that exits 2 with one line (its default prints usage, also status 2)."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"shfit: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="shfit", description=(
+        "Scattered spherical-harmonic approximation for environment-lit volumes: "
+        "run experiments and ablations from TOML configs."))
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
+
+    r = sub.add_parser("run", help="run one experiment from a config file")
+    r.add_argument("config", help="TOML config (e.g. configs/default.toml)")
+    r.add_argument("--out", default=None,
+                   help="output folder (default: runs/<config name>)")
+    r.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a config key (repeatable)")
+    r.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    a = sub.add_parser("ablate", help="run the product of parameter sweeps, resumably")
+    a.add_argument("config", help="TOML config")
+    a.add_argument("--sweep", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
+                   help="a swept key and its values (repeatable; the product is run)")
+    a.add_argument("--out", default=None, help="output folder (default: runs/<config>_ablate)")
+    a.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a config key (repeatable)")
+    a.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def _default_out(config: str, suffix: str = "") -> str:
+    stem = os.path.splitext(os.path.basename(config))[0]
+    return os.path.join("runs", stem + suffix)
+
+
+def _bad_input_types():
+    from .config import ConfigError
+
+    types_ = [ConfigError, ValueError, FileNotFoundError, IsADirectoryError,
+              NotADirectoryError, PermissionError]
+    try:
+        from .io import ShfitIOError
+
+        types_.append(ShfitIOError)
+    except ImportError:  # pragma: no cover - io is part of the package
+        pass
+    return tuple(types_)
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    text = msg[0] if msg else type(e).__name__
+    if isinstance(e, OSError) and e.filename and str(e.filename) not in text:
+        text = f"{e.filename}: {text}"
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from . import __version__
+
+        print(f"shfit {__version__}")
+        return EXIT_OK
+    if args.command is None:
+        parser.print_help()
+        return EXIT_OK
+    try:
+        if args.command == "run":
+            from .config import load_config
+            from .experiment import run_experiment
+
+            cfg = load_config(args.config, args.overrides)
+            out = args.out or _default_out(args.config)
+            run_experiment(cfg, out, progress=not args.quiet, echo=True)
+        elif args.command == "ablate":
+            from .config import load_config
+            from .experiment import parse_sweeps, run_ablation
+
+            cfg = load_config(args.config, args.overrides)
+            sweeps = parse_sweeps(args.sweep) if args.sweep else dict(cfg.ablate.sweep)
+            out = args.out or _default_out(args.config, "_ablate")
+            run_ablation(cfg, sweeps, out, progress=not args.quiet, echo=True)
+        return EXIT_OK
+    except KeyboardInterrupt:
+        print("shfit: interrupted", file=sys.stderr)
+        return 130
+    except _bad_input_types() as e:
+        if os.environ.get("SHFIT_DEBUG"):
+            traceback.print_exc()
+        print(f"shfit: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as e:  # noqa: BLE001 - the last line of defence
+        if os.environ.get("SHFIT_DEBUG"):
+            traceback.print_exc()
+        print(f"shfit: internal error: {type(e).__name__}: {_one_line(e)}"
+              " (set SHFIT_DEBUG=1 for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
