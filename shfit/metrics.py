@@ -1,0 +1,106 @@
+"""Field and image error against a reference.
+
+- `field_rel_rms(pred, ref)`: ``||pred - ref||_F / ||ref||_F`` over probe points
+  ``(n, K)`` (all coefficients together).
+- `rel_mse(img, ref)`: ``mean((img - ref)^2) / mean(ref^2)`` (all pixels and channels).
+- `psnr(img, ref)`: ``10 log10(peak^2 / mse)`` on linear HDR values with
+  ``peak = max(ref)``; ``inf`` for identical images.
+- `flip(img, ref)`: HDR-FLIP (`flip_evaluator`, NVIDIA's reference implementation)
+  on linear RGB; returns the mean and the ``(H, W)`` error map. HDR-FLIP needs
+  non-negative input: tiny negative values (round-off of a fitted field) are clipped
+  to zero, larger ones refused.
+
+All functions take numpy or JAX arrays, compute in float64 numpy and return Python
+floats (and numpy maps).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["field_rel_rms", "rel_mse", "psnr", "flip", "image_metrics",
+           "FLIP_NEGATIVE_TOL"]
+
+#: Negative values down to ``-FLIP_NEGATIVE_TOL * max(ref)`` are clipped to zero before
+#: FLIP (round-off and the ringing of truncated SH lighting); below that is an error.
+FLIP_NEGATIVE_TOL = 1e-2
+
+
+def _pair(a, b, what, ndim=None):
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"{what}: shapes differ: {a.shape} vs reference {b.shape}")
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{what}: expected {ndim}-d arrays; got shape {a.shape}")
+    if a.size == 0:
+        raise ValueError(f"{what}: empty arrays")
+    for name, x in (("prediction", a), ("reference", b)):
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{what}: the {name} holds {int(np.sum(~np.isfinite(x)))}"
+                             " NaN/Inf values")
+    return a, b
+
+
+def field_rel_rms(pred, ref) -> float:
+    """``||pred - ref||_F / ||ref||_F`` of transfer vectors ``(n, K)`` on probe points."""
+    p, r = _pair(pred, ref, "field_rel_rms", ndim=2)
+    den = np.linalg.norm(r)
+    if den == 0:
+        raise ValueError("field_rel_rms: the reference is all zero")
+    return float(np.linalg.norm(p - r) / den)
+
+
+def rel_mse(img, ref) -> float:
+    """``mean((img - ref)^2) / mean(ref^2)`` over all pixels and channels."""
+    a, b = _pair(img, ref, "rel_mse")
+    den = np.mean(b * b)
+    if den == 0:
+        raise ValueError("rel_mse: the reference image is all zero")
+    return float(np.mean((a - b) ** 2) / den)
+
+
+def psnr(img, ref) -> float:
+    """PSNR in dB on linear HDR values, peak ``max(ref)``; ``inf`` when identical."""
+    a, b = _pair(img, ref, "psnr")
+    peak = float(np.max(b))
+    if peak <= 0:
+        raise ValueError("psnr: the reference's peak is <= 0")
+    mse = float(np.mean((a - b) ** 2))
+    if mse == 0:
+        return math.inf
+    return 10.0 * math.log10(peak * peak / mse)
+
+
+def flip(img, ref, **parameters) -> tuple[float, np.ndarray]:
+    """Mean HDR-FLIP error and its ``(H, W)`` map (``flip_evaluator.evaluate`` in "HDR"
+    mode, linear RGB in, no colour map). ``parameters`` go to FLIP (``ppd``,
+    ``startExposure``, ``stopExposure``, ``numExposures``, ``tonemapper``); by default
+    FLIP picks the exposure range from the reference."""
+    import flip_evaluator
+
+    a, b = _pair(img, ref, "flip", ndim=3)
+    if a.shape[2] != 3:
+        raise ValueError(f"flip: expected (H, W, 3) RGB images; got {a.shape}")
+    peak = max(float(np.max(b)), 0.0)
+    for name, x in (("prediction", a), ("reference", b)):
+        lo = float(np.min(x))
+        if lo < -FLIP_NEGATIVE_TOL * max(peak, 1e-30):
+            raise ValueError(f"flip: the {name} has negative radiance (min {lo:.4g},"
+                             f" reference peak {peak:.4g}); HDR-FLIP needs values >= 0")
+    a = np.ascontiguousarray(np.clip(a, 0, None), np.float32)
+    b = np.ascontiguousarray(np.clip(b, 0, None), np.float32)
+    err, mean, _ = flip_evaluator.evaluate(b, a, "HDR", inputsRGB=False, applyMagma=False,
+                                           computeMeanError=True, parameters=parameters)
+    return float(mean), np.asarray(err)[..., 0]
+
+
+def image_metrics(img, ref, *, with_flip: bool = True) -> dict:
+    """``{"rel_mse", "psnr_db", "flip"}`` of ``img`` against ``ref`` (DESIGN's
+    ``image.*`` entries); ``flip`` is omitted when ``with_flip`` is False."""
+    out = {"rel_mse": rel_mse(img, ref), "psnr_db": psnr(img, ref)}
+    if with_flip:
+        out["flip"] = flip(img, ref)[0]
+    return out
