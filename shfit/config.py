@@ -25,7 +25,8 @@ Sections and keys (defaults in brackets):
     ``path`` [""]; ``zenith`` [[0.25, 0.45, 0.95]], ``horizon`` [[0.9, 0.95, 1.0]],
     ``ground`` [[0.3, 0.25, 0.2]]: sky colours; ``sun_dir`` [[0.4, -0.3, 0.85]];
     ``sun_size_deg`` [0.0]: angular radius of the sun lobe, 0 for none;
-    ``sun_strength`` [0.0]: the sun lobe's total power relative to the sky's;
+    ``sun_strength`` [0.0]: the sun lobe's total power ``∫ L dω`` per channel (the sun
+    is added only when both size and strength are positive);
     ``color`` [[1, 1, 1]]: the constant environment; ``intensity`` [1.0]: overall
     scale; ``map_height`` [128]: rows of the rasterised procedural map (width twice that).
 ``[camera]``
