@@ -1,0 +1,765 @@
+"""Camera, single-scatter environment renderer over any `TransferField`, its reference.
+
+Physics (DESIGN.md): along a camera ray ``o + t d``,
+``L = ∫ T(t) sigma_s(x)/(4π) Σ_k l_k t_k(x) dt + T_far L_env(d)``.
+
+Quadrature. The ray is marched from ``t_start`` with a fixed step ``h`` (default half a
+voxel). Sample ``n`` covers ``[t_start + n h, t_start + (n+1) h]`` (the last one is cut at
+``t_end``), its density is read at the segment's midpoint, and it contributes the exact
+integral of ``T sigma_t`` over a segment of constant extinction,
+``w_n = T_n (1 - exp(-sigma_t seg))``, ``T_{n+1} = T_n exp(-sigma_t seg)``. The image is
+``albedo/(4π) Σ_n w_n Σ_k l_k t_k(x_n) + T_far L_env(d)``: second order in ``h``, and with
+albedo 1 and ``L_s = L_env = 1`` the weights and ``T_far`` sum to one exactly.
+
+Where the time goes (two passes):
+
+1. *March* (jitted, fixed chunks of pixels). An occupancy grid of ``BRICK^3``-voxel
+   bricks (`Occupancy`, dilated by one brick, so it is conservative for trilinear
+   lookups and for the coarse march) gives each ray the interval ``[t_start, t_end]``
+   between its first and last occupied brick; outside it the density is exactly zero,
+   so skipping it changes nothing. The fine march is a ``lax.while_loop`` per chunk that
+   stops when every ray in it has left its interval or its transmittance fell below
+   `T_CUTOFF` (early termination). It records, per ray, the samples that matter
+   (``w_n > 0``): their step index and weight.
+2. *Shade*. The recorded samples of the whole image are packed and the transfer field is
+   evaluated on them in fixed-size padded chunks (`DEFAULT_FIELD_CHUNK`), so an
+   expensive field (`shfit.fields.Exact`) runs only where density is non-zero and light
+   still reaches the eye. The result is a per-pixel *transfer image*
+   ``P_k = 1/(4π) Σ_n w_n t_k(x_n)`` (`TransferImages`); the image is
+   ``albedo * P @ l + T_far L_env(d)`` (`relight`): relighting a fixed view is one
+   matrix product.
+
+Early termination drops the rest of a ray once ``T < T_CUTOFF``: the image is then low by
+at most ``T_CUTOFF`` times the largest in-scattered radiance, and ``T_far`` is the
+transmittance at that point (at most ``T_CUTOFF``) rather than the true, smaller one.
+
+Results do not depend on the chunk sizes (each ray's samples depend only on the ray and
+the occupancy grid). The *differentiable* path (`render_image(..., differentiable=True)`,
+taken automatically when the density is a tracer) marches every ray over the same
+samples with a ``lax.scan`` (reverse-mode differentiable) and shades them all; it agrees
+with the packed path to round-off. Gradients flow to the density (through the camera
+rays' weights and transmittance, the transfer field held fixed), to the lighting
+coefficients and to the environment map (background).
+
+`render_reference` replaces ``Σ_k l_k t_k(x)`` with a direct quadrature
+``Σ_d w_d V(x, ω_d) L_d`` over many directions (`shfit.visibility.transmittance`,
+`shfit.lighting.cell_radiance`): no SH truncation and no spatial approximation.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .fields import Exact, TransferField
+from .lighting import Environment, cell_radiance, project_sh, sh_radiance
+from .sh import sphere_rule
+from .volume import Volume, is_concrete, ray_box, sample_density
+
+__all__ = [
+    "Camera",
+    "Occupancy",
+    "TransferImages",
+    "build_occupancy",
+    "full_occupancy",
+    "transfer_images",
+    "relight",
+    "render_image",
+    "render_exact_sh",
+    "render_reference",
+    "render_reference_images",
+    "bare_march",
+    "BRICK",
+    "T_CUTOFF",
+    "DEFAULT_CHUNK",
+    "DEFAULT_FIELD_CHUNK",
+    "DEFAULT_STEP_VOXELS",
+    "DEFAULT_REFERENCE_DIRECTIONS",
+]
+
+#: Early termination: a ray stops once its transmittance falls below this.
+T_CUTOFF = 1e-4
+#: Occupancy brick edge, in voxels.
+BRICK = 8
+#: Default camera-ray step, in voxels (of the smallest voxel edge).
+DEFAULT_STEP_VOXELS = 0.5
+#: Pixels per march chunk (contiguous rows, so a chunk's rays are coherent).
+DEFAULT_CHUNK = 4096
+#: Samples per transfer-field evaluation chunk.
+DEFAULT_FIELD_CHUNK = 8192
+#: Directions of the reference's quadrature (spherical Fibonacci).
+DEFAULT_REFERENCE_DIRECTIONS = 1024
+
+_FOUR_PI = 4.0 * math.pi
+
+
+# --------------------------------------------------------------------------------------
+# Camera
+
+
+class Camera(eqx.Module):
+    """A pinhole camera (DESIGN.md): at ``origin`` looking at ``target``, world up
+    ``+z``, ``fov`` the horizontal field of view in degrees, one ray through each pixel
+    centre, row 0 at the top of the image, column 0 at the left.
+
+    Camera right is ``forward x up`` (so a camera looking along ``+y`` has ``+x`` on
+    its right) and camera up is ``right x forward``.
+    """
+
+    origin: Float[Array, "3"]
+    target: Float[Array, "3"]
+    fov: float = eqx.field(static=True, default=40.0)
+    width: int = eqx.field(static=True, default=64)
+    height: int = eqx.field(static=True, default=64)
+
+    def __init__(self, origin, target=(0.0, 0.0, 0.0), fov=40.0, width=64, height=64):
+        self.origin = np.asarray(origin, np.float64)
+        self.target = np.asarray(target, np.float64)
+        self.fov = float(fov)
+        self.width = int(width)
+        self.height = int(height)
+
+    def __check_init__(self):
+        for name in ("origin", "target"):
+            v = getattr(self, name)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"Camera({name}=...) must be a finite 3-vector; got {v}")
+        if not 0 < self.fov < 180:
+            raise ValueError(f"Camera(fov={self.fov}): expected degrees in (0, 180)")
+        if self.width < 1 or self.height < 1:
+            raise ValueError(f"Camera(width={self.width}, height={self.height}): need >= 1")
+        f = self.target - self.origin
+        if np.linalg.norm(f) == 0:
+            raise ValueError("Camera: origin and target coincide")
+        f = f / np.linalg.norm(f)
+        if np.linalg.norm(np.cross(f, [0.0, 0.0, 1.0])) < 1e-6:
+            raise ValueError("Camera: the view direction is parallel to the world up +z")
+
+    def basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(forward, right, up)`` unit vectors (float64 numpy)."""
+        f = self.target - self.origin
+        f = f / np.linalg.norm(f)
+        r = np.cross(f, [0.0, 0.0, 1.0])
+        r = r / np.linalg.norm(r)
+        u = np.cross(r, f)
+        return f, r, u
+
+    def rays(self, dtype=jnp.float32) -> tuple[Array, Array]:
+        """``origins (H, W, 3)`` and unit ``dirs (H, W, 3)`` of the pixel-centre rays."""
+        f, r, u = self.basis()
+        tx = math.tan(math.radians(self.fov) / 2)
+        ty = tx * self.height / self.width
+        x = (2 * (np.arange(self.width) + 0.5) / self.width - 1) * tx
+        y = (1 - 2 * (np.arange(self.height) + 0.5) / self.height) * ty
+        d = f + x[None, :, None] * r + y[:, None, None] * u
+        d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        o = np.broadcast_to(self.origin, d.shape)
+        return jnp.asarray(o, dtype), jnp.asarray(d, dtype)
+
+
+# --------------------------------------------------------------------------------------
+# Occupancy (empty-space skipping)
+
+
+class Occupancy(eqx.Module):
+    """Coarse occupancy: ``mask[b]`` is True when brick ``b`` (``brick^3`` voxels) or one
+    of its 26 neighbours holds a voxel with density > 0. Bricks tile the volume's box
+    from ``bbox_min`` with edge ``brick * voxel_size`` (the last ones may overhang)."""
+
+    mask: Any  # (bx, by, bz) bool
+    bbox_min: Float[Array, "3"]
+    brick_size: Float[Array, "3"]
+    brick: int = eqx.field(static=True, default=BRICK)
+
+    @property
+    def occupied_fraction(self) -> float:
+        return float(jnp.mean(self.mask))
+
+
+def build_occupancy(volume: Volume, brick: int = BRICK) -> Occupancy:
+    """`Occupancy` of a volume with concrete density (numpy; not differentiable)."""
+    if not is_concrete(volume.density):
+        raise ValueError("build_occupancy needs a concrete density (build it outside jit/grad"
+                         " and pass occupancy=...)")
+    if brick < 1:
+        raise ValueError(f"build_occupancy(brick={brick}): expected >= 1")
+    d = np.asarray(volume.density) > 0
+    nb = [-(-s // brick) for s in d.shape]
+    pad = np.zeros([n * brick for n in nb], bool)
+    pad[: d.shape[0], : d.shape[1], : d.shape[2]] = d
+    occ = pad.reshape(nb[0], brick, nb[1], brick, nb[2], brick).any(axis=(1, 3, 5))
+    dil = np.zeros([n + 2 for n in nb], bool)
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                dil[i:i + nb[0], j:j + nb[1], k:k + nb[2]] |= occ
+    mask = dil[1:-1, 1:-1, 1:-1]
+    dt = volume.density.dtype
+    return Occupancy(jnp.asarray(mask), jnp.asarray(volume.bbox_min, dt),
+                     jnp.asarray(volume.voxel_size * brick, dt), int(brick))
+
+
+def full_occupancy(volume: Volume) -> Occupancy:
+    """One occupied brick covering the box: no empty-space skipping (the default for
+    traced densities)."""
+    dt = volume.density.dtype
+    return Occupancy(jnp.ones((1, 1, 1), bool), jnp.asarray(volume.bbox_min, dt),
+                     jnp.asarray(volume.extent, dt), max(volume.shape))
+
+
+@functools.partial(jax.jit, static_argnames=("n_coarse", "n_real"))
+def _ray_intervals(bbox_min, bbox_max, occ: Occupancy, o, d, h, n_coarse: int,
+                   n_real: int | None = None):
+    """Per-ray ``[t_start, t_end]`` between the first and last occupied brick.
+
+    Coarse samples every half brick from the box entry to the box exit (both ends
+    included). Because the mask is dilated by a brick, the coarse sample just before the
+    first occupied point (and just after the last) is in the mask, so the interval
+    contains every point of non-zero density; one more coarse step of margin on either
+    side absorbs round-off. The ends are snapped outwards to the fine lattice of a march
+    from the box entry (step ``h``). A ray that meets no occupied brick gets an empty
+    interval.
+    """
+    t_near, t_far = ray_box(o, d, bbox_min, bbox_max)
+    t_far = jnp.maximum(t_far, t_near)
+    s = 0.5 * jnp.min(occ.brick_size)
+    shape = jnp.asarray(occ.mask.shape)
+    j = jnp.arange(n_coarse, dtype=o.dtype)
+    tc = jnp.minimum(t_near[..., None] + j * s, t_far[..., None])  # (..., n_coarse)
+    x = o[..., None, :] + tc[..., None] * d[..., None, :]
+    b = jnp.floor((x - occ.bbox_min) / occ.brick_size).astype(jnp.int32)
+    b = jnp.clip(b, 0, shape - 1)
+    hit = occ.mask[b[..., 0], b[..., 1], b[..., 2]] & (t_far > t_near)[..., None]
+    big = jnp.asarray(jnp.finfo(o.dtype).max, o.dtype)
+    first = jnp.min(jnp.where(hit, tc, big), -1)
+    last = jnp.max(jnp.where(hit, tc, -big), -1)
+    any_hit = jnp.any(hit, -1)
+    # Snap to the lattice of a march from the box entry, so that skipping only drops
+    # samples of exactly zero density and the kept samples are the same as without it.
+    k0 = jnp.floor(jnp.maximum(first - s - t_near, 0.0) / h)
+    k1 = jnp.ceil(jnp.maximum(last + s - t_near, 0.0) / h)
+    t_start = jnp.where(any_hit, t_near + k0 * h, t_near)
+    t_end = jnp.where(any_hit, jnp.minimum(t_near + k1 * h, t_far), t_near)
+    if n_real is not None:  # rays past n_real are padding: empty intervals
+        real = jnp.arange(o.shape[0]) < n_real
+        t_start = jnp.where(real, t_start, 0.0)
+        t_end = jnp.where(real, t_end, 0.0)
+    return t_start, t_end
+
+
+def _sample(o, d, t_start, t_end, n, h):
+    """Midpoint and length of segment ``n`` of a ray (``n`` broadcastable)."""
+    t0 = t_start + n * h
+    seg = jnp.clip(t_end - t0, 0.0, h)
+    x = o + (t0 + 0.5 * seg)[..., None] * d
+    return x, seg
+
+
+# --------------------------------------------------------------------------------------
+# Pass 1: march
+
+
+def _default_step(volume: Volume, step):
+    if step is None:
+        return DEFAULT_STEP_VOXELS * float(np.min(np.asarray(volume.voxel_size)))
+    step = float(step)
+    if not (step > 0 and np.isfinite(step)):
+        raise ValueError(f"step={step}: expected a positive, finite step in world units")
+    return step
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps", "record"))
+def _march_chunk(volume, o, d, t_start, t_end, h, max_steps, record):
+    """Fine march of one chunk of rays ``(C, 3)``; a while_loop with early termination.
+
+    Returns ``tau (C,)`` and, when ``record``, ``w (C, S)``, ``idx (C, S)`` (step
+    index of each recorded sample, ``S = max_steps``) and ``count (C,)``.
+    """
+    C = o.shape[0]
+    dt = o.dtype
+    n_ray = jnp.ceil((t_end - t_start) / h).astype(jnp.int32)
+    cut = jnp.asarray(-math.log(T_CUTOFF), dt)
+    rows = jnp.arange(C)
+    S = max_steps if record else 1
+
+    def active(n, tau):
+        return (n < n_ray) & (tau <= cut)
+
+    def cond(state):
+        n, tau = state[0], state[1]
+        return (n < max_steps) & jnp.any(active(n, tau))
+
+    def body(state):
+        n, tau, w_buf, i_buf, count = state
+        x, seg = _sample(o, d, t_start, t_end, n.astype(dt), h)
+        sig = volume.sigma_scale * sample_density(volume, x)
+        on = active(n, tau)
+        od = jnp.where(on, sig * seg, 0.0)
+        w = jnp.exp(-tau) * -jnp.expm1(-od)
+        if record:
+            keep = on & (w > 0)
+            slot = jnp.where(keep, count, S)  # out of range -> dropped
+            w_buf = w_buf.at[rows, slot].set(w, mode="drop")
+            i_buf = i_buf.at[rows, slot].set(n, mode="drop")
+            count = count + keep.astype(jnp.int32)
+        return n + 1, tau + od, w_buf, i_buf, count
+
+    state = (jnp.asarray(0, jnp.int32), jnp.zeros((C,), dt), jnp.zeros((C, S), dt),
+             jnp.zeros((C, S), jnp.int32), jnp.zeros((C,), jnp.int32))
+    _, tau, w_buf, i_buf, count = jax.lax.while_loop(cond, body, state)
+    return tau, w_buf, i_buf, count
+
+
+class _Rays(eqx.Module):
+    o: Array  # (P, 3) padded
+    d: Array
+    t_start: Array
+    t_end: Array
+    n_pix: int = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+
+
+def _setup_rays(volume, camera, h, occupancy, chunk):
+    """Rays of the camera, padded to a multiple of ``chunk``, with their intervals."""
+    dt = volume.density.dtype
+    o, d = camera.rays(dt)
+    o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+    n_pix = o.shape[0]
+    if occupancy is None:
+        occupancy = build_occupancy(volume) if is_concrete(volume.density) \
+            else full_occupancy(volume)
+    diag = float(np.linalg.norm(np.asarray(volume.extent)))
+    n_coarse = int(math.ceil(diag / (0.5 * float(np.min(np.asarray(occupancy.brick_size)))))) + 2
+    pad = (-n_pix) % chunk
+    if pad:  # padded rays repeat ray 0 with an empty interval
+        o = jnp.concatenate([o, jnp.broadcast_to(o[:1], (pad, 3))])
+        d = jnp.concatenate([d, jnp.broadcast_to(d[:1], (pad, 3))])
+    ts, te = _ray_intervals(volume.bbox_min, volume.bbox_max, occupancy, o, d,
+                            jnp.asarray(h, dt), n_coarse, n_pix)
+    ts, te = jax.lax.stop_gradient(ts), jax.lax.stop_gradient(te)
+    max_steps = max(1, int(math.ceil(diag / h)) + 1)
+    return _Rays(o, d, ts, te, n_pix, max_steps)
+
+
+def _check_chunk(name, chunk, n=None):
+    """Validate a chunk size; with ``n`` (the work size), clamp it to the next power of
+    two >= ``n`` (at least 64), so small renders do not pad to a large chunk."""
+    if not isinstance(chunk, int | np.integer) or chunk < 1:
+        raise ValueError(f"{name}={chunk!r}: expected a positive integer")
+    chunk = int(chunk)
+    if n is not None:
+        chunk = min(chunk, max(64, 1 << max(0, int(n) - 1).bit_length()))
+    return chunk
+
+
+def _march_all(volume, rays: _Rays, h, chunk, record):
+    """Pass 1 over all chunks. Returns ``tau (n_pix,)`` and, when ``record``, the packed
+    samples ``(pix (M,), step (M,), w (M,))`` as numpy arrays."""
+    taus, pix, steps, ws = [], [], [], []
+    h_arr = jnp.asarray(h, rays.o.dtype)
+    n_chunks = rays.o.shape[0] // chunk
+    shaped = [a.reshape((n_chunks, chunk) + a.shape[1:])
+              for a in (rays.o, rays.d, rays.t_start, rays.t_end)]
+    for c in range(n_chunks):
+        tau, w_buf, i_buf, count = _march_chunk(
+            volume, *(a[c] for a in shaped), h_arr, rays.max_steps, record)
+        taus.append(tau)
+        if record:
+            w_np = np.asarray(w_buf)
+            r, s = np.nonzero(np.arange(w_np.shape[1])[None, :] < np.asarray(count)[:, None])
+            pix.append(r + c * chunk)
+            steps.append(np.asarray(i_buf)[r, s])
+            ws.append(w_np[r, s])
+    tau = np.concatenate([np.asarray(t) for t in taus])[: rays.n_pix]
+    if not record:
+        return tau, None
+    pix = np.concatenate(pix)
+    keep = pix < rays.n_pix
+    return tau, (pix[keep], np.concatenate(steps)[keep], np.concatenate(ws)[keep])
+
+
+# --------------------------------------------------------------------------------------
+# Pass 2: shade packed samples
+
+
+@eqx.filter_jit
+def _eval_jit(field, points):
+    return field.eval(points)
+
+
+def _field_evaluator(field):
+    """``points -> values``: jitted when the field traces, else eager (`Exact` marches
+    with Python-level step counts and runs its own jitted kernel)."""
+    if isinstance(field, Exact) or not hasattr(field, "eval"):
+        return field.eval if hasattr(field, "eval") else field
+    state = {"jit": True}
+
+    def fn(p):
+        if state["jit"]:
+            try:
+                return _eval_jit(field, p)
+            except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError,
+                    jax.errors.TracerIntegerConversionError):
+                state["jit"] = False
+        return field.eval(p)
+
+    return fn
+
+
+@jax.jit
+def _accumulate(acc, pix, w, values):
+    return acc.at[pix].add(w[:, None] * values)
+
+
+@jax.jit
+def _packed_points(o, d, t_start, t_end, h, pix, step):
+    x, _ = _sample(o[pix], d[pix], t_start[pix], t_end[pix], step.astype(o.dtype), h)
+    return x
+
+
+def _shade_packed(rays: _Rays, h, samples, fn, channels, field_chunk, dtype):
+    """``Σ_n w_n fn(x_n)`` per pixel over packed samples: ``(n_pix, channels)``."""
+    pix, step, w = samples
+    M = pix.shape[0]
+    acc = jnp.zeros((rays.n_pix, channels), dtype)
+    F = _check_chunk("field_chunk", field_chunk, M)
+    h_arr = jnp.asarray(h, dtype)
+    for c0 in range(0, M, F):
+        p = pix[c0:c0 + F]
+        s = step[c0:c0 + F]
+        ww = w[c0:c0 + F]
+        pad = F - p.shape[0]
+        if pad:  # padded entries carry weight 0 and read pixel 0
+            p = np.concatenate([p, np.zeros(pad, p.dtype)])
+            s = np.concatenate([s, np.zeros(pad, s.dtype)])
+            ww = np.concatenate([ww, np.zeros(pad, ww.dtype)])
+        x = _packed_points(rays.o, rays.d, rays.t_start, rays.t_end, h_arr,
+                           jnp.asarray(p), jnp.asarray(s))
+        vals = jnp.asarray(fn(x), dtype)
+        if vals.shape != (F, channels):
+            raise ValueError(f"transfer field returned shape {vals.shape};"
+                             f" expected ({F}, {channels})")
+        acc = _accumulate(acc, jnp.asarray(p), jnp.asarray(ww, dtype), vals)
+    return acc
+
+
+# --------------------------------------------------------------------------------------
+# Dense (differentiable) path
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps",))
+def _march_dense(volume, o, d, t_start, t_end, h, n_steps):
+    """Every sample of every ray: ``w (n_steps, P)``, ``x (n_steps, P, 3)``, ``tau (P,)``."""
+    n_ray = jnp.ceil((t_end - t_start) / h).astype(jnp.int32)
+    cut = jnp.asarray(-math.log(T_CUTOFF), o.dtype)
+
+    def body(tau, n):
+        x, seg = _sample(o, d, t_start, t_end, n.astype(o.dtype), h)
+        sig = volume.sigma_scale * sample_density(volume, x)
+        on = (n < n_ray) & (jax.lax.stop_gradient(tau) <= cut)
+        od = jnp.where(on, sig * seg, 0.0)
+        w = jnp.exp(-tau) * -jnp.expm1(-od)
+        return tau + od, (w, x)
+
+    tau, (w, x) = jax.lax.scan(body, jnp.zeros(o.shape[:1], o.dtype),
+                               jnp.arange(n_steps, dtype=jnp.int32))
+    return w, x, tau
+
+
+def _render_dense(volume, rays: _Rays, h, fn, light_sh, field_chunk):
+    """In-scattered radiance per pixel ``(n_pix, 3)`` and ``tau``: every sample shaded,
+    the light applied per sample (``w_n (t(x_n) @ l)``, an independent order of
+    operations from `relight`'s ``(Σ w t) @ l``)."""
+    n_pix = rays.n_pix
+    o, d = rays.o[:n_pix], rays.d[:n_pix]
+    ts, te = rays.t_start[:n_pix], rays.t_end[:n_pix]
+    n_steps = int(jnp.max(jnp.ceil((te - ts) / h))) if is_concrete(ts) else rays.max_steps
+    n_steps = max(1, n_steps)
+    w, x, tau = _march_dense(volume, o, d, ts, te, jnp.asarray(h, o.dtype), n_steps)
+    pts = x.reshape(-1, 3)
+    M = pts.shape[0]
+    pad = (-M) % field_chunk
+    if pad:
+        pts = jnp.concatenate([pts, jnp.broadcast_to(pts[:1], (pad, 3))])
+    out = []
+    for c0 in range(0, pts.shape[0], field_chunk):
+        t = fn(pts[c0:c0 + field_chunk])
+        out.append(t @ light_sh if light_sh is not None else t)
+    vals = jnp.concatenate(out)[:M].reshape(w.shape + (-1,))
+    Ls = jnp.sum(w[..., None] * vals, axis=0) / _FOUR_PI
+    return Ls, tau
+
+
+# --------------------------------------------------------------------------------------
+# Public API
+
+
+class TransferImages(eqx.Module):
+    """A fixed view rendered once, relightable by a matrix product (`relight`).
+
+    Attributes:
+        transfer: ``(H, W, C)``: ``1/(4π) Σ_n w_n f_c(x_n)`` per pixel, where ``f`` is the
+            transfer field (``C = K`` SH coefficients) or, for the reference, the
+            in-scattered RGB radiance (``C = 3``).
+        t_far: ``(H, W)`` transmittance of each pixel's ray through the volume.
+        dirs: ``(H, W, 3)`` unit ray directions (for the background).
+        albedo: ``(3,)`` RGB single-scattering albedo (kept apart from ``transfer``).
+        samples: number of shaded samples (the work pass 2 did).
+    """
+
+    transfer: Array
+    t_far: Array
+    dirs: Array
+    albedo: Array
+    samples: int = eqx.field(static=True, default=0)
+
+
+def _light_sh(light, bands, dtype):
+    if isinstance(light, Environment):
+        return project_sh(light, bands).astype(dtype)
+    l = jnp.asarray(light, dtype)
+    if l.shape != (bands * bands, 3):
+        raise ValueError(f"light must be an Environment or ({bands * bands}, 3) SH"
+                         f" coefficients for a {bands}-band field; got shape {l.shape}")
+    return l
+
+
+def _resolve_background(background, light, light_sh):
+    """``background`` argument -> an `Environment`, ``None`` (black) or ``"sh"``."""
+    if isinstance(background, str):
+        if background != "light":
+            raise ValueError(f"background={background!r}: expected 'light', None or an"
+                             " Environment")
+        return light if isinstance(light, Environment) else "sh"
+    if background is None or isinstance(background, Environment):
+        return background
+    raise ValueError(f"background={type(background).__name__}: expected 'light', None or"
+                     " an Environment")
+
+
+def _background_radiance(bg, light_sh, dirs):
+    if bg is None:
+        return jnp.zeros(dirs.shape, dirs.dtype)
+    if isinstance(bg, str):
+        return sh_radiance(light_sh, dirs).astype(dirs.dtype)
+    return bg.radiance(dirs).astype(dirs.dtype)
+
+
+def _background(background, light, light_sh, dirs):
+    """Background radiance along ``dirs`` ``(..., 3)``."""
+    return _background_radiance(_resolve_background(background, light, light_sh), light_sh,
+                                dirs)
+
+
+@eqx.filter_jit
+def _compose(images, l, bg):
+    bgr = _background_radiance(bg, l, images.dirs)
+    return images.albedo * (images.transfer @ l) + images.t_far[..., None] * bgr
+
+
+def _check_field(field):
+    if not hasattr(field, "eval") or not hasattr(field, "bands"):
+        raise ValueError(f"field={type(field).__name__}: expected a TransferField"
+                         " (with .eval(points) and .bands)")
+    return int(field.bands)
+
+
+def transfer_images(volume: Volume, field: TransferField, camera: Camera, *,
+                    step: float | None = None, chunk: int = DEFAULT_CHUNK,
+                    field_chunk: int = DEFAULT_FIELD_CHUNK,
+                    occupancy: Occupancy | None = None) -> TransferImages:
+    """Render a view once into per-pixel transfer images (pass 1 + pass 2).
+
+    Args:
+        volume: the medium (concrete density).
+        field: any `TransferField` (``eval (n, 3) -> (n, K)``).
+        camera: the view.
+        step: camera-ray step in world units (default `DEFAULT_STEP_VOXELS` voxels).
+        chunk: pixels per march chunk; field_chunk: samples per field evaluation.
+        occupancy: empty-space skipping grid (default: `build_occupancy(volume)`).
+
+    Returns:
+        `TransferImages` with ``transfer (H, W, K)``.
+    """
+    K = _check_field(field) ** 2
+    return _transfer_images(volume, _field_evaluator(field), K, camera, step=step,
+                            chunk=chunk, field_chunk=field_chunk, occupancy=occupancy)
+
+
+def _transfer_images(volume, fn, channels, camera, *, step, chunk, field_chunk, occupancy):
+    if not is_concrete(volume.density):
+        raise ValueError("transfer_images needs a concrete density; use"
+                         " render_image(..., differentiable=True) under jit/grad")
+    chunk = _check_chunk("chunk", chunk, camera.width * camera.height)
+    field_chunk = _check_chunk("field_chunk", field_chunk)
+    h = _default_step(volume, step)
+    dt = volume.density.dtype
+    rays = _setup_rays(volume, camera, h, occupancy, chunk)
+    tau, samples = _march_all(volume, rays, h, chunk, record=True)
+    acc = _shade_packed(rays, h, samples, fn, channels, field_chunk, dt) / _FOUR_PI
+    H, W = camera.height, camera.width
+    return TransferImages(acc.reshape(H, W, channels), jnp.asarray(np.exp(-tau).reshape(H, W)),
+                          rays.d[: rays.n_pix].reshape(H, W, 3), volume.albedo_rgb,
+                          int(samples[0].shape[0]))
+
+
+def relight(images: TransferImages, light_sh: Float[Array, "K 3"] | Environment, *,
+            background: Environment | str | None = "light") -> Float[Array, "H W 3"]:
+    """Image of a fixed view under new lighting: ``albedo * (P @ l) + T_far L_bg(d)``.
+
+    Args:
+        images: from `transfer_images`.
+        light_sh: ``(K, 3)`` SH lighting (or an `Environment`, projected here).
+        background: ``"light"`` (the environment itself, or the SH light's band-limited
+            radiance when ``light_sh`` is an array), ``None`` (black) or an
+            `Environment`.
+
+    Returns:
+        ``(H, W, 3)`` linear HDR radiance.
+    """
+    K = images.transfer.shape[-1]
+    bands = int(round(math.sqrt(K)))
+    l = _light_sh(light_sh, bands, images.transfer.dtype)
+    return _compose(images, l, _resolve_background(background, light_sh, l))
+
+
+def render_image(volume: Volume, field: TransferField, light, camera: Camera, *,
+                 background: Environment | str | None = "light", step: float | None = None,
+                 chunk: int = DEFAULT_CHUNK, field_chunk: int = DEFAULT_FIELD_CHUNK,
+                 occupancy: Occupancy | None = None,
+                 differentiable: bool | None = None) -> Float[Array, "H W 3"]:
+    """Single-scatter image of ``volume`` lit by ``light`` through a transfer field.
+
+    Args:
+        volume: the medium; ``volume.albedo`` (scalar or RGB) gives ``sigma_s``.
+        field: any `TransferField` with ``field.bands`` bands.
+        light: an `Environment` (projected on ``field.bands`` bands with
+            `shfit.lighting.project_sh`) or ``(K, 3)`` SH coefficients.
+        camera: the view (``height x width`` pixels).
+        background: see `relight`.
+        step: camera-ray step in world units (default half the smallest voxel edge).
+        chunk: pixels per march chunk; field_chunk: samples per field evaluation (the
+            image does not depend on either).
+        occupancy: empty-space skipping grid; default `build_occupancy(volume)` when the
+            density is concrete, else the whole box. Pass the same one to compare a
+            differentiable render with finite differences.
+        differentiable: march every sample with ``lax.scan`` and shade them all (slower;
+            reverse-mode differentiable in ``volume.density``, ``light`` and the
+            background). Default: True when the density is a tracer.
+
+    Returns:
+        ``(H, W, 3)`` linear HDR radiance in the volume's dtype.
+    """
+    bands = _check_field(field)
+    dt = volume.density.dtype
+    l = _light_sh(light, bands, dt)
+    if differentiable is None:
+        differentiable = not is_concrete(volume.density)
+    if not differentiable:
+        ti = transfer_images(volume, field, camera, step=step, chunk=chunk,
+                             field_chunk=field_chunk, occupancy=occupancy)
+        if isinstance(background, str) and background == "light" \
+                and isinstance(light, Environment):
+            background = light
+        return relight(ti, l, background=background)
+    chunk = _check_chunk("chunk", chunk)
+    field_chunk = _check_chunk("field_chunk", field_chunk)
+    h = _default_step(volume, step)
+    rays = _setup_rays(volume, camera, h, occupancy, chunk)
+    Ls, tau = _render_dense(volume, rays, h, _field_evaluator(field), l, field_chunk)
+    d = rays.d[: rays.n_pix]
+    bg = _background(background, light, l, d)
+    img = volume.albedo_rgb * Ls + jnp.exp(-tau)[:, None] * bg
+    return img.reshape(camera.height, camera.width, 3)
+
+
+def render_exact_sh(volume: Volume, light, camera: Camera, bands: int, *,
+                    directions: int = 256, transfer_step: float | None = None,
+                    **kw) -> Float[Array, "H W 3"]:
+    """`render_image` with `shfit.fields.Exact` (exact SH transfer at every sample):
+    isolates SH truncation from spatial approximation."""
+    field = Exact(volume, int(bands), int(directions), transfer_step)
+    return render_image(volume, field, light, camera, **kw)
+
+
+def bare_march(volume: Volume, camera: Camera, *, step: float | None = None,
+               chunk: int = DEFAULT_CHUNK, occupancy: Occupancy | None = None
+               ) -> Float[Array, "H W"]:
+    """Camera rays through the density only (no lighting): ``T_far (H, W)``.
+
+    The timing floor every method pays (same intervals, step and early termination as
+    pass 1, without recording samples). The background image is
+    ``T_far[..., None] * env.radiance(dirs)``.
+    """
+    chunk = _check_chunk("chunk", chunk, camera.width * camera.height)
+    h = _default_step(volume, step)
+    rays = _setup_rays(volume, camera, h, occupancy, chunk)
+    tau, _ = _march_all(volume, rays, h, chunk, record=False)
+    return jnp.asarray(np.exp(-tau).reshape(camera.height, camera.width))
+
+
+def render_reference_images(volume: Volume, env: Environment, camera: Camera, *,
+                            directions: int = DEFAULT_REFERENCE_DIRECTIONS,
+                            step: float | None = None, shadow_step: float | None = None,
+                            rule: str = "fibonacci", light: str = "cell",
+                            chunk: int = DEFAULT_CHUNK, field_chunk: int = 2048,
+                            occupancy: Occupancy | None = None) -> TransferImages:
+    """Reference shading as `TransferImages` with ``C = 3`` (RGB in-scattered light).
+
+    At each camera sample ``x``: ``Σ_d w_d V(x, ω_d) L_d`` with ``V`` from
+    `shfit.visibility.transmittance` (step ``shadow_step``, default half a voxel) and
+    ``L_d`` the rule's per-direction radiance: ``light="cell"`` (`cell_radiance`: the
+    map's power conserved, nothing missed between directions) or ``"point"``
+    (``env.radiance(ω_d)``). Image: ``albedo * transfer + T_far L_env(d)``.
+    """
+    from .visibility import transmittance
+
+    dirs, wts = sphere_rule(int(directions), rule, volume.density.dtype)
+    if light == "cell":
+        Ld = cell_radiance(env, dirs, wts)
+    elif light == "point":
+        Ld = env.radiance(dirs)
+    else:
+        raise ValueError(f"light={light!r}: expected 'cell' or 'point'")
+    wL = (wts[:, None] * Ld).astype(volume.density.dtype)  # (D, 3)
+    sstep = _default_step(volume, shadow_step)
+
+    def fn(points):
+        return transmittance(volume, points, dirs, step=sstep) @ wL
+
+    return _transfer_images(volume, fn, 3, camera, step=step, chunk=chunk,
+                            field_chunk=_check_chunk("field_chunk", field_chunk),
+                            occupancy=occupancy)
+
+
+def render_reference(volume: Volume, env: Environment, camera: Camera, *,
+                     directions: int = DEFAULT_REFERENCE_DIRECTIONS,
+                     step: float | None = None, shadow_step: float | None = None,
+                     background: Environment | str | None = "light",
+                     **kw) -> Float[Array, "H W 3"]:
+    """The reference ("truth") image: direct quadrature of ``∫ L_env V dω`` at every
+    camera-ray sample, no SH truncation and no spatial approximation.
+
+    Args:
+        volume, env, camera: the scene.
+        directions: quadrature directions (spherical Fibonacci by default).
+        step: camera-ray step; shadow_step: step of the shadow rays (world units).
+        background: ``"light"`` (``env``), ``None`` or another `Environment`.
+        **kw: see `render_reference_images` (``rule``, ``light``, ``chunk``, ...).
+
+    Returns:
+        ``(H, W, 3)`` linear HDR radiance.
+    """
+    ti = render_reference_images(volume, env, camera, directions=directions, step=step,
+                                 shadow_step=shadow_step, **kw)
+    if isinstance(background, str) and background == "light":
+        background = env
+    eye = jnp.eye(3, dtype=ti.transfer.dtype)  # the channels are RGB already
+    return _compose(ti, eye, _resolve_background(background, env, None))
