@@ -1,0 +1,290 @@
+"""SH transfer by ray marching, and the dense SH grid baselines.
+
+Invariants checked: the optical depth of a Gaussian blob matches its closed form (erf)
+to the trilinear interpolation error of the voxelised blob; the transfer vector is
+the quadrature of ``exp(-tau)`` against the SH; a homogeneous ball's centre sees
+``exp(-sigma R)`` in every direction; the midpoint march converges at second order;
+empty space gives ``V = 1`` exactly; opaque media give ``V = 0`` with finite
+gradients; results do not depend on the chunking; the swept dense grid agrees with
+the naive one, the more closely the finer the grid.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shfit import visibility as vis
+from shfit.fields import DenseGrid
+from shfit.scenes import (
+    empty_scene,
+    gaussian_blob,
+    gaussian_optical_depth,
+    homogeneous_ball,
+    sphere_cloud,
+)
+from shfit.sh import project, sh_basis, sphere_rule
+from shfit.volume import Volume, ray_box
+
+SQRT_4PI = math.sqrt(4 * math.pi)
+#: float32 round-off on a sum of ~1e3 terms of order 1.
+F32_SUM_TOL = 1e-4
+#: float64 round-off, same sums.
+F64_SUM_TOL = 1e-10
+
+
+def _blob(res=32):
+    sc = gaussian_blob(res, width=0.25, peak=1.0, centre=(0.1, -0.05, 0.0), sigma_scale=4.0)
+    return sc.volume, sc.params
+
+
+def _trilinear_tau_bound(vol, params):
+    """Bound on the optical-depth error of the voxelised Gaussian along any ray:
+    trilinear interpolation errs by at most ``(hx^2 + hy^2 + hz^2) / 8 * max|d2 rho|``
+    with ``max|d2 rho| = peak / w^2``, over an effective path ``sqrt(2 pi) w`` (the
+    blob's integral length); the midpoint rule's own ``O(h^2)`` error is smaller
+    (half-voxel steps)."""
+    h = np.asarray(vol.voxel_size, float)
+    w, peak, s = params["width"], params["peak"], params["sigma_scale"]
+    return s * float(np.sum(h**2)) / 8 * peak / w**2 * math.sqrt(2 * math.pi) * w
+
+
+def _random_dirs(rng, n):
+    d = rng.normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_gaussian_optical_depth_closed_form():
+    vol, params = _blob(32)
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-0.6, 0.6, size=(40, 3))
+    dirs = _random_dirs(rng, 50)
+    V = np.asarray(vis.transmittance(vol, jnp.asarray(pts, jnp.float32),
+                                     jnp.asarray(dirs, jnp.float32)), float)
+    _, t_far = ray_box(jnp.asarray(pts[:, None]), jnp.asarray(dirs[None]), vol.bbox_min,
+                       vol.bbox_max)
+    tau_exact = gaussian_optical_depth(pts[:, None], dirs[None], np.asarray(t_far, float),
+                                       **{k: params[k] for k in ("width", "peak", "centre",
+                                                                 "sigma_scale")})
+    err = np.abs(-np.log(V) - tau_exact)
+    bound = _trilinear_tau_bound(vol, params)
+    assert tau_exact.max() > 1.0  # the test sees real attenuation
+    assert err.max() < bound
+    # Guard: the error is the voxelisation's, so it falls ~4x when voxels halve.
+    vol16, _ = _blob(16)
+    V16 = np.asarray(vis.transmittance(vol16, jnp.asarray(pts, jnp.float32),
+                                       jnp.asarray(dirs, jnp.float32)), float)
+    err16 = np.abs(-np.log(V16) - tau_exact)
+    assert np.sqrt(np.mean(err16**2)) > 2.5 * np.sqrt(np.mean(err**2))
+
+
+def test_transfer_is_quadrature_of_closed_form_visibility():
+    vol, params = _blob(32)
+    bands, n_dirs = 4, 128
+    pts = np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.1], [-0.5, 0.4, 0.6], [0.9, 0.9, -0.9]])
+    dirs, w = (np.asarray(a, float) for a in sphere_rule(n_dirs))
+    _, t_far = ray_box(jnp.asarray(pts[:, None]), jnp.asarray(dirs[None]), vol.bbox_min,
+                       vol.bbox_max)
+    tau = gaussian_optical_depth(pts[:, None], dirs[None], np.asarray(t_far, float),
+                                 **{k: params[k] for k in ("width", "peak", "centre",
+                                                           "sigma_scale")})
+    Y = np.asarray(sh_basis(jnp.asarray(dirs), bands), float)
+    t_exact = np.exp(-tau) @ (Y * w[:, None])
+    t = np.asarray(vis.transfer_at(vol, jnp.asarray(pts, jnp.float32), bands,
+                                   directions=n_dirs), float)
+    # |dV| <= |dtau| (exp is 1-Lipschitz on [0, inf)) and sum_j w_j |Y_k| <= sqrt(4 pi).
+    tol = SQRT_4PI * _trilinear_tau_bound(vol, params)
+    assert np.abs(t - t_exact).max() < tol
+    assert np.abs(t_exact[:, 0] - SQRT_4PI).max() > 0.5  # real shadowing
+
+
+def test_homogeneous_ball_centre():
+    sc = homogeneous_ball(32, radius=0.6, sigma_scale=2.0)
+    vol, R, s = sc.volume, sc.params["radius"], sc.params["sigma_scale"]
+    t = np.asarray(vis.transfer_at(vol, jnp.zeros((1, 3)), 4, directions=512), float)[0]
+    expect = SQRT_4PI * math.exp(-s * R)
+    # The voxelised surface is smeared over about one voxel (partial volumes, then
+    # trilinear): the radius seen along a ray is R +- h, so V within exp(-s R) e^{+-s h}.
+    h = float(vol.voxel_size[0])
+    tol = expect * (math.exp(s * h) - 1)
+    assert abs(t[0] - expect) < tol
+    assert np.abs(t[1:]).max() < tol
+    assert abs(t[0] - SQRT_4PI) > 10 * tol  # not trivially unshadowed
+
+
+def test_step_convergence_second_order(x64):
+    """Observed order of the midpoint march on a smooth density (same grid, the step
+    shrinks; the reference is a 64x finer step)."""
+    vol, _ = _blob(16)
+    vol = vol.replace(density=jnp.asarray(vol.density, jnp.float64))
+    rng = np.random.default_rng(3)
+    pts = jnp.asarray(rng.uniform(-0.5, 0.5, (6, 3)))
+    dirs = jnp.asarray(_random_dirs(rng, 12))
+    h0 = 0.37 * float(vol.voxel_size[0])  # incommensurate with the voxels
+
+    def tau(h):
+        return -np.log(np.asarray(vis.transmittance(vol, pts, dirs, step=h)))
+
+    ref = tau(h0 / 64)
+    errs = [np.sqrt(np.mean((tau(h0 / 2**i) - ref) ** 2)) for i in range(3)]
+    orders = np.log2(np.asarray(errs[:-1]) / np.asarray(errs[1:]))
+    assert np.all(orders > 1.6) and np.all(orders < 2.6), orders
+
+
+def test_empty_volume_is_fully_visible():
+    vol = empty_scene(12).volume
+    rng = np.random.default_rng(0)
+    pts = jnp.asarray(rng.uniform(-1.2, 1.2, (20, 3)), jnp.float32)
+    dirs, w = sphere_rule(64)
+    V = vis.transmittance(vol, pts, dirs)
+    np.testing.assert_array_equal(np.asarray(V), 1.0)
+    t = vis.transfer_at(vol, pts, 3, directions=64)
+    ones = project(jnp.ones(64), dirs, w, 3)
+    np.testing.assert_allclose(t, jnp.broadcast_to(ones, t.shape), atol=F32_SUM_TOL)
+    np.testing.assert_allclose(t[:, 0], SQRT_4PI, rtol=F32_SUM_TOL)
+
+
+def test_opaque_volume_zero_visibility_finite_gradients():
+    dens = jnp.ones((6, 6, 6), jnp.float32)
+    vol = Volume(dens, sigma_scale=1e4)  # optical depth >= 1e4 from inside
+    pts = jnp.asarray([[0.1, -0.2, 0.3], [0.0, 0.5, -0.5]], jnp.float32)
+    t = vis.transfer_at(vol, pts, 2, directions=32)
+    np.testing.assert_array_equal(np.asarray(t), 0.0)
+    g_p, g_d = jax.grad(lambda p, d: vis.transfer_at(vol.replace(density=d), p, 2,
+                                                     directions=32).sum(), (0, 1))(pts, dens)
+    assert np.all(np.isfinite(g_p)) and np.all(np.isfinite(g_d))
+
+
+def test_gradients_match_finite_differences(x64):
+    vol, _ = _blob(12)
+    vol = vol.replace(density=jnp.asarray(vol.density, jnp.float64))
+    pts = jnp.asarray([[0.2, -0.1, 0.15], [-0.3, 0.25, 0.05]])
+    v = jnp.asarray([[0.3, -0.5, 0.8], [0.6, 0.1, -0.2]])
+
+    def f(p):
+        return vis.transfer_at(vol, p, 2, directions=32)
+
+    _, jvp = jax.jvp(f, (pts,), (v,))
+    # The march is piecewise smooth in the point (a new partial step starts whenever
+    # the path length crosses a multiple of the step), so the difference is taken
+    # small enough to stay on one piece: truncation O(eps^2), round-off ~1e-16 / eps.
+    eps = 1e-7
+    fd = (f(pts + eps * v) - f(pts - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(jvp, fd, atol=1e-7, rtol=1e-6)
+    g = jax.grad(lambda p: jnp.vdot(f(p), jnp.ones((2, 4))))(pts)
+    np.testing.assert_allclose(jnp.vdot(g, v), jvp.sum(), rtol=1e-10)
+
+
+def test_chunk_size_independence():
+    vol = sphere_cloud(24).volume
+    rng = np.random.default_rng(2)
+    pts = jnp.asarray(rng.uniform(vol.bbox_min, vol.bbox_max, (37, 3)), jnp.float32)
+    a = vis.transfer_at(vol, pts, 3, directions=48, chunk=64, block=4096)
+    b = vis.transfer_at(vol, pts, 3, directions=48, chunk=5, block=100)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    dirs, _ = sphere_rule(48)
+    np.testing.assert_array_equal(vis.transmittance(vol, pts, dirs, chunk=64),
+                                  vis.transmittance(vol, pts, dirs, chunk=3, block=77))
+
+
+def test_fast_march_matches_plain_march():
+    vol = sphere_cloud(24).volume
+    rng = np.random.default_rng(4)
+    pts = jnp.asarray(rng.uniform(vol.bbox_min, vol.bbox_max, (30, 3)), jnp.float32)
+    dirs, _ = sphere_rule(40)
+    h = vis.default_step(vol)
+    plain = jnp.exp(-vis._tau_plain(vol, pts, dirs, h, vis._num_steps(vol, h), 16))
+    np.testing.assert_allclose(vis.transmittance(vol, pts, dirs), plain, atol=F32_SUM_TOL)
+
+
+def test_dtypes(x64):
+    vol, _ = _blob(12)
+    p32 = jnp.asarray([[0.1, 0.2, 0.3]], jnp.float32)
+    t32 = vis.transfer_at(vol, p32, 2, directions=32)
+    assert t32.dtype == jnp.float32
+    vol64 = vol.replace(density=jnp.asarray(vol.density, jnp.float64))
+    t64 = vis.transfer_at(vol64, p32.astype(jnp.float64), 2, directions=32)
+    assert t64.dtype == jnp.float64
+    np.testing.assert_allclose(t32, t64, atol=F32_SUM_TOL)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(points=np.array([[np.nan, 0.0, 0.0]])), "NaN"),
+        (dict(points=np.zeros((3, 2))), "shape"),
+        (dict(points=np.zeros((0, 3))), "empty"),
+        (dict(step=0.0), "step"),
+        (dict(step=-1.0), "step"),
+        (dict(directions=0), "directions"),
+        (dict(bands=0), "bands"),
+        (dict(rule="grid"), "rule"),
+    ],
+)
+def test_bad_input(kwargs, match):
+    vol = empty_scene(4).volume
+    args = dict(points=np.zeros((2, 3)), bands=2)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        vis.transfer_at(vol, args.pop("points"), args.pop("bands"), **args)
+
+
+def test_transmittance_bad_dirs():
+    vol = empty_scene(4).volume
+    with pytest.raises(ValueError, match="dirs"):
+        vis.transmittance(vol, np.zeros((2, 3)), np.ones((4, 3)))
+
+
+# --------------------------------------------------------------------------------------
+# Dense grids.
+
+#: Naive vs swept dense grid on the Gaussian blob, relative RMS over all coefficients.
+#: The sweep's bilinear re-interpolation per slice errs by O(h^2); over O(1/h) slices
+#: that is O(h) (measured 0.65% at 16^3, 0.36% at 32^3 nodes); 1.5% leaves a margin.
+SWEEP_REL_RMS_TOL = 0.015
+
+
+def _rel_rms(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.sqrt(np.mean((a - b) ** 2) / np.mean(b**2)))
+
+
+def test_dense_sweep_matches_naive_and_converges():
+    vol, _ = _blob(24)
+    kw = dict(directions=64)
+    errs = []
+    for g in (6, 12):
+        naive = vis.dense_grid_naive(vol, g, 3, **kw)
+        sweep = vis.dense_grid_sweep(vol, g, 3, **kw)
+        assert sweep.shape == naive.shape == (g, g, g, 9)
+        errs.append(_rel_rms(sweep, naive))
+    assert errs[1] < SWEEP_REL_RMS_TOL
+    assert errs[1] < 0.8 * errs[0]  # shrinks with the grid spacing
+
+
+def test_dense_sweep_non_cubic_grid_and_empty():
+    vol = sphere_cloud((16, 12, 20)).volume
+    res = (5, 4, 7)
+    a = vis.dense_grid_naive(vol, res, 2, directions=32)
+    b = vis.dense_grid_sweep(vol, res, 2, directions=32)
+    assert _rel_rms(b, a) < 0.1  # coarse grid on a sharp cloud: diffusion-limited
+    assert float(jnp.min(a[..., 0])) < 0.5 * SQRT_4PI  # real shadowing
+    # Empty medium (same shapes, so the compiled sweep is reused): V = 1 exactly.
+    t = vis.dense_grid_sweep(vol.replace(sigma_scale=0.0), res, 2, directions=32)
+    dirs, w = sphere_rule(32)
+    np.testing.assert_allclose(t, jnp.broadcast_to(project(jnp.ones(32), dirs, w, 2),
+                                                   res + (4,)), atol=F32_SUM_TOL)
+
+
+def test_dense_field():
+    vol, _ = _blob(24)
+    f = vis.dense_field(vol, 6, 3, directions=64, method="sweep")  # as in the test above
+    assert isinstance(f, DenseGrid) and f.values.shape == (6, 6, 6, 9)
+    nodes = vis.grid_points(vol, 6).reshape(-1, 3)
+    np.testing.assert_allclose(f.eval(nodes), f.values.reshape(-1, 9), atol=1e-5)
+    with pytest.raises(ValueError, match="method"):
+        vis.dense_field(vol, 6, 2, method="fast")
