@@ -120,13 +120,12 @@ def test_isosurface_inside_denser_outside_thinner(cloud):
 
 def test_isosurface_split_counts(cloud):
     v = cloud.volume
-    lo, hi = S.isosurface_samples(v, 10, inside_fraction=0.26, outside_fraction=0.74), None
-    assert lo.shape == (10, 3)
+    p = S.isosurface_samples(v, 10, inside_fraction=0.26, outside_fraction=0.74)
+    assert p.shape == (10, 3)  # round(2.6) + round(7.4) = 10: no point lost or doubled
     with pytest.raises(ValueError, match="at most 1"):
         S.isosurface_samples(v, 10, inside_fraction=0.6, outside_fraction=0.6)
     with pytest.raises(ValueError, match="inside_fraction"):
         S.isosurface_samples(v, 10, inside_fraction=-0.1)
-    del hi
 
 
 # ------------------------------------------------------------ primitives, baselines

@@ -1,0 +1,208 @@
+"""Sample placement benchmark: probe field error per strategy and count, the adaptive
+trajectory, and optimistix refinement before/after.
+
+    python experiments/bench_sampling.py            # full: 48^3 clouds, 100..800 samples
+    python experiments/bench_sampling.py --quick    # smoke: 24^3, 50/100 samples
+
+For each scene (``sphere_cloud`` and ``cumulus``), every strategy places the same
+counts; exact SH (`transfer_at`) at the samples; the same fit models (the paper's
+global cubic, `fit_polynomial(degree=3)`, and the local partition-of-unity model,
+`fit_local(occupancy=volume)`); the error is the field rel. RMS on *held-out* probes
+(density-distributed, drawn with their own seed, never seen by any strategy, the
+adaptive one included; its own selection probes are a separate set). The adaptive
+strategy runs once to the largest count, adding ``counts[0] // 2`` samples per round,
+so its prefix at each count is exactly what a run with that budget would return.
+
+Refinement: a small isosurface set, moved by `refine_samples` (LM, Gauss-Newton, BFGS)
+to lower the error of the refinement's ridge-regularised global fit on its probes;
+each solve runs twice (the second reuses the compilation), so compile and run times
+are reported apart. Errors before/after on the refinement probes and on the
+held-out probes.
+
+Writes ``experiments/results/bench_sampling.json`` (atomically) and prints tables.
+Timings are wall seconds on this machine's CPU (float32); ``fit_s`` includes the
+fit's compilation for each new sample count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import jax
+
+import shfit
+from shfit import sampling as S
+from shfit.fit import fit_local, fit_polynomial
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "experiments" / "results" / "bench_sampling.json"
+BASELINES = ("isosurface", "primitives", "uniform", "density", "jittered_grid")
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn())
+    return out, time.perf_counter() - t0
+
+
+def _models(volume):
+    return {
+        "global3": lambda p, v: fit_polynomial(p, v, 3),
+        "local": lambda p, v: fit_local(p, v, occupancy=volume),
+    }
+
+
+def bench_scene(kind, res, counts, bands, tkw, n_probes, refine_cfg, log):
+    scene = shfit.make_scene(kind, res)
+    vol = scene.volume
+    test = S.density_samples(vol, n_probes, seed=12345)
+    test_v, t_probe = _timed(lambda: shfit.transfer_at(vol, test, bands, **tkw))
+    out = dict(scene=kind, resolution=res, occupied_fraction=vol.occupied_fraction(),
+               test_probes=n_probes, probe_transfer_s=t_probe, rows=[], adaptive={},
+               refine=[])
+    models = _models(vol)
+    for strategy in BASELINES:
+        for n in counts:
+            pts, t_place = _timed(lambda s=strategy, n=n: S.place_samples(
+                s, vol, n, seed=0, scene=scene))
+            vals, t_tr = _timed(lambda p=pts: shfit.transfer_at(vol, p, bands, **tkw))
+            for mname, fit in models.items():
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    field, t_fit = _timed(lambda f=fit, p=pts, v=vals: f(p, v))
+                err = S.field_rel_rms(field.eval(test), test_v)
+                row = dict(strategy=strategy, count=n, model=mname, rel_rms=err,
+                           place_s=t_place, transfer_s=t_tr, fit_s=t_fit)
+                out["rows"].append(row)
+                log(f"  {kind:12s} {strategy:13s} {n:5d} {mname:8s} {err:.4f}")
+    step = max(1, counts[0] // 2)
+    for mname, fit in models.items():
+        def quiet(p, v, f=fit):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return f(p, v)
+
+        t0 = time.perf_counter()
+        r = S.adaptive_samples(vol, counts[-1], bands=bands, fit_fn=quiet, probes=n_probes,
+                               initial=step, batch=step, test_probes=test,
+                               test_values=test_v, transfer_kw=tkw, seed=0)
+        wall = time.perf_counter() - t0
+        held = dict(r.test_trajectory)
+        for n in counts:
+            out["rows"].append(dict(strategy="adaptive", count=n, model=mname,
+                                    rel_rms=held[n], place_s=None, transfer_s=None,
+                                    fit_s=None))
+            log(f"  {kind:12s} {'adaptive':13s} {n:5d} {mname:8s} {held[n]:.4f}")
+        out["adaptive"][mname] = dict(
+            trajectory_selection=[list(t) for t in r.trajectory],
+            trajectory_held_out=[list(t) for t in r.test_trajectory],
+            wall_s=wall, transfer_s=r.transfer_s, fit_s=r.fit_s,
+            initial=step, batch=step)
+
+    # refinement
+    rc = refine_cfg
+    pts0 = S.isosurface_samples(vol, rc["samples"], seed=0)
+    pr = S.density_samples(vol, rc["probes"], seed=777)
+    rtkw = dict(directions=rc["directions"])
+    pv = shfit.transfer_at(vol, pr, rc["bands"], **rtkw)
+    test_r = shfit.transfer_at(vol, test, rc["bands"], **rtkw)
+
+    def held_out(points):
+        vals = shfit.transfer_at(vol, points, rc["bands"], **rtkw)
+        lo, hi = vol.bbox_min, vol.bbox_max
+        own = S._ridge_poly_fit(points, vals, rc["degree"], S.REFINE_RIDGE, lo, hi)
+        return S.field_rel_rms(own.eval(test), test_r)
+
+    for method, steps in rc["methods"].items():
+        kw = dict(bands=rc["bands"], degree=rc["degree"], method=method, max_steps=steps,
+                  transfer_kw=rtkw)
+        first = S.refine_samples(vol, pts0, pr, pv, **kw)
+        second = S.refine_samples(vol, pts0, pr, pv, **kw)
+        item = dict(method=method, samples=rc["samples"], probes=rc["probes"],
+                    bands=rc["bands"], degree=rc["degree"], directions=rc["directions"],
+                    max_steps=steps, error_before=second.error_before,
+                    error_after=second.error_after, solver_error=second.solver_error,
+                    reverted=second.reverted, result=second.result,
+                    num_steps=second.num_steps, run_s=second.wall_s,
+                    compile_s=max(0.0, first.wall_s - second.wall_s),
+                    held_out_before=held_out(pts0), held_out_after=held_out(second.points))
+        out["refine"].append(item)
+        log(f"  {kind:12s} refine {method:12s} {item['error_before']:.4f} ->"
+            f" {item['error_after']:.4f} (held-out {item['held_out_before']:.4f} ->"
+            f" {item['held_out_after']:.4f}) {item['result']} steps={item['num_steps']}"
+            f" run {item['run_s']:.2f}s compile {item['compile_s']:.2f}s")
+    return out
+
+
+def table(results) -> str:
+    lines = []
+    for sc in results["scenes"]:
+        models = sorted({r["model"] for r in sc["rows"]})
+        counts = sorted({r["count"] for r in sc["rows"]})
+        for m in models:
+            lines.append(f"\n{sc['scene']} {sc['resolution']}^3, model {m}: held-out probe"
+                         " field rel. RMS")
+            lines.append(f"{'strategy':14s}" + "".join(f"{n:>9d}" for n in counts))
+            for s in BASELINES + ("adaptive",):
+                e = {r["count"]: r["rel_rms"] for r in sc["rows"]
+                     if r["strategy"] == s and r["model"] == m}
+                lines.append(f"{s:14s}" + "".join(f"{e[n]:9.4f}" for n in counts))
+        lines.append(f"\n{sc['scene']} refinement (rel. RMS on refinement probes;"
+                     " held-out in brackets)")
+        for it in sc["refine"]:
+            lines.append(
+                f"  {it['method']:12s} {it['error_before']:.4f} -> {it['error_after']:.4f}"
+                f"  [{it['held_out_before']:.4f} -> {it['held_out_after']:.4f}]"
+                f"  {it['result']}, {it['num_steps']} steps, run {it['run_s']:.2f} s,"
+                f" compile {it['compile_s']:.2f} s{' (reverted)' if it['reverted'] else ''}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small smoke-test sizes")
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args(argv)
+    if args.quick:
+        cfg = dict(res=24, counts=[50, 100], bands=3, directions=32, probes=500,
+                   refine=dict(samples=24, probes=64, bands=2, degree=2, directions=16,
+                               methods={"lm": 5, "gauss_newton": 5, "bfgs": 10}))
+    else:
+        cfg = dict(res=48, counts=[100, 200, 400, 800], bands=4, directions=64, probes=2000,
+                   refine=dict(samples=40, probes=256, bands=3, degree=2, directions=32,
+                               methods={"lm": 10, "gauss_newton": 10, "bfgs": 20}))
+    tkw = dict(directions=cfg["directions"])
+    results = dict(
+        config=dict(cfg, quick=args.quick, dtype="float32"),
+        machine=dict(platform=platform.platform(), python=sys.version.split()[0],
+                     jax=jax.__version__, devices=[str(d) for d in jax.devices()],
+                     cpus=os.cpu_count()),
+        scenes=[])
+    t0 = time.perf_counter()
+    for kind in ("sphere_cloud", "cumulus"):
+        results["scenes"].append(bench_scene(kind, cfg["res"], cfg["counts"], cfg["bands"],
+                                             tkw, cfg["probes"], cfg["refine"], print))
+        results["total_s"] = time.perf_counter() - t0
+        _write_json(args.out, results)
+    print(table(results))
+    print(f"\nwrote {args.out} ({results['total_s']:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
