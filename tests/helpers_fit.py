@@ -1,0 +1,130 @@
+"""A zoo of least-squares fitting problems with an independent float64 reference.
+
+Each case builds sample positions and smooth target values in numpy float64; the
+reference is ``numpy.linalg.lstsq`` (SVD, minimum norm) on a Legendre Vandermonde
+matrix built by numpy (`numpy.polynomial.legendre.legvander3d`, total degree
+selected), over coordinates normalised independently of `shfit.fit` (centred on the
+mean, scaled by the largest deviation; flat axes left unscaled). The *fitted values*
+of a total-degree-d least-squares fit do not depend on the basis or the affine
+normalisation (they are the orthogonal projection onto the same space), so they are
+what the tests compare; they are unique even when the coefficients are not.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from numpy.polynomial import legendre
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    name: str
+    points: np.ndarray  # (n, 3) float64
+    values: np.ndarray  # (n, K) float64
+    degree: int
+    rank_deficient: bool = False
+
+
+def target(points: np.ndarray, K: int = 4) -> np.ndarray:
+    """Smooth SH-like targets ``(n, K)`` of positions normalised by their box."""
+    lo, hi = points.min(0), points.max(0)
+    span = np.where(hi - lo > 0, hi - lo, 1.0)
+    u = 2 * (points - lo) / span - 1
+    cols = [np.exp(-np.sum((u - 0.2) ** 2, 1)),
+            np.sin(1.5 * u[:, 0]) * np.cos(u[:, 1]) + 0.3 * u[:, 2],
+            1.0 / (1.5 + u[:, 0] + 0.3 * u[:, 1] * u[:, 2]),
+            np.cos(2 * u[:, 2]) * u[:, 0] - 0.5]
+    return np.stack([cols[k % 4] * (1 + 0.1 * k) for k in range(K)], 1)
+
+
+def total_degree_columns(degree: int) -> np.ndarray:
+    """Column indices of ``legvander3d(..., [d, d, d])`` with ``i + j + k <= d``."""
+    d1 = degree + 1
+    i, j, k = np.meshgrid(np.arange(d1), np.arange(d1), np.arange(d1), indexing="ij")
+    flat = (i * d1 * d1 + j * d1 + k).ravel()
+    return flat[(i + j + k).ravel() <= degree]
+
+
+def reference_design(points: np.ndarray, degree: int) -> np.ndarray:
+    """Legendre total-degree design matrix ``(n, m)`` by numpy, float64."""
+    p = np.asarray(points, np.float64)
+    c = p.mean(0)
+    s = np.abs(p - c).max(0)
+    s = np.where(s > 1e-12 * max(s.max(), 1e-300), s, 1.0)
+    u = (p - c) / s
+    V = legendre.legvander3d(u[:, 0], u[:, 1], u[:, 2], [degree] * 3)
+    return V[:, total_degree_columns(degree)]
+
+
+def lstsq_fitted(points, values, degree, weights=None):
+    """``(fitted values (n, K), rank, singular values)`` of the float64 SVD fit."""
+    X = reference_design(points, degree)
+    Y = np.asarray(values, np.float64)
+    sw = np.ones(len(X)) if weights is None else np.sqrt(np.asarray(weights, np.float64))
+    coef, _, rank, sv = np.linalg.lstsq(X * sw[:, None], Y * sw[:, None], rcond=None)
+    return X @ coef, int(rank), sv
+
+
+def rel_err(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def uniform_case(n=400, degree=3, K=4, seed=0) -> Case:
+    p = np.random.default_rng(seed).uniform(-1, 1, (n, 3))
+    return Case(f"uniform_d{degree}", p, target(p, K), degree)
+
+
+def offset_case(n=400, degree=3, offset=1e5, span=1e-4, seed=1) -> Case:
+    """A tiny box far from the origin: raw monomials lose every digit here."""
+    p = offset + span * np.random.default_rng(seed).uniform(0, 1, (n, 3))
+    return Case("offset_1e5_span_1e-4", p, target(p), degree)
+
+
+def clustered_case(n=400, degree=4, seed=2) -> Case:
+    """Five tight clusters (std 0.02) in the unit box; most of the box is empty."""
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-0.8, 0.8, (5, 3))
+    p = centres[rng.integers(0, 5, n)] + 0.02 * rng.normal(size=(n, 3))
+    return Case("clustered", p, target(p), degree)
+
+
+def sphere_case(n=400, degree=3, seed=3) -> Case:
+    """Points exactly on the unit sphere: ``x^2+y^2+z^2-1`` times {1, x, y, z} vanish,
+    so 4 of the 20 degree-3 directions are in the null space (rank 16)."""
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    p = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return Case("sphere", p, target(p), degree, rank_deficient=True)
+
+
+def coplanar_case(n=400, degree=3, seed=4) -> Case:
+    """All points on the plane z = 0.3 (10 of 20 degree-3 directions are lost)."""
+    p = np.random.default_rng(seed).uniform(-1, 1, (n, 3))
+    p[:, 2] = 0.3
+    return Case("coplanar", p, target(p), degree, rank_deficient=True)
+
+
+def duplicated_case(n_distinct=15, repeats=4, degree=3, seed=5) -> Case:
+    """15 distinct points, each 4 times: 60 rows but rank 15 < 20 terms."""
+    p = np.random.default_rng(seed).uniform(-1, 1, (n_distinct, 3))
+    p = np.repeat(p, repeats, axis=0)
+    return Case("duplicated", p, target(p), degree, rank_deficient=True)
+
+
+def high_degree_case(degree, n=800, seed=6) -> Case:
+    p = np.random.default_rng(seed + degree).uniform(-1, 1, (n, 3))
+    return Case(f"uniform_d{degree}", p, target(p), degree)
+
+
+def polynomial_values(points, degree, K=3, seed=7) -> np.ndarray:
+    """Random polynomials of total degree ``degree`` in raw coordinates ``(n, K)``."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros((len(points), K))
+    for a in range(degree + 1):
+        for b in range(degree + 1 - a):
+            for c in range(degree + 1 - a - b):
+                mono = points[:, 0] ** a * points[:, 1] ** b * points[:, 2] ** c
+                out += mono[:, None] * rng.normal(size=K)
+    return out
