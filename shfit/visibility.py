@@ -70,6 +70,7 @@ __all__ = [
     "dense_grid_naive",
     "dense_grid_sweep",
     "dense_field",
+    "sweep_lookups",
     "DEFAULT_DIRECTIONS",
     "DEFAULT_STEP_VOXELS",
 ]
@@ -83,6 +84,8 @@ DEFAULT_STEP_VOXELS = 0.5
 DEFAULT_CHUNK = 64
 #: Rays per marched block (static): the vector width of the march.
 DEFAULT_BLOCK = 4096
+#: Rays are sorted by length in buckets of this many steps (see `_sorted_rays`).
+_LENGTH_BUCKET = 4
 #: Steps per while-loop iteration (manual unroll).
 _UNROLL = 4
 
@@ -168,27 +171,48 @@ def _padded_flat(density):
 
 def _sorted_rays(volume, p, dirs, h, n_steps):
     """Rays from points ``p`` ``(P, 3)`` along ``dirs`` ``(D, 3)``, sorted by their
-    length inside the box: ray index ``(R,)`` (into the flat ``(P, D)`` order), start
-    in voxel coordinates ``(3, R)``, voxel-space direction ``(3, R)``, length ``(R,)``.
+    length inside the box: ray index ``(R,)`` into the direction-major ``(D, P)``
+    order, start in voxel coordinates ``(3, R)``, voxel-space direction ``(3, R)``,
+    length ``(R,)``.
 
-    The sort key is ``ceil(len / h) * R + ray`` in int32 (one-array sort, the fastest
-    on XLA:CPU); ``lax.sort_key_val`` when that could overflow.
+    The sort key is ``ceil(len / (G h)) * R + ray`` in int32 (a one-array sort, the
+    fastest on XLA:CPU): lengths are bucketed by ``G = _LENGTH_BUCKET`` steps and,
+    within a bucket, rays keep the direction-major order, so neighbouring lanes of a
+    block are parallel rays from nearby points (the points are Morton-sorted) and
+    share cache lines. ``lax.sort_key_val`` when the key could overflow.
     """
     P, D = p.shape[0], dirs.shape[0]
     R = P * D
-    t_near, t_far = ray_box(p[:, None, :], dirs[None, :, :], volume.bbox_min, volume.bbox_max)
+    t_near, t_far = ray_box(p[None, :, :], dirs[:, None, :], volume.bbox_min, volume.bbox_max)
     length = jnp.maximum(t_far - t_near, 0.0).reshape(-1)
     ray = jnp.arange(R, dtype=jnp.int32)
-    if (n_steps + 2) * R < 2**31:
-        q = jnp.clip(jnp.ceil(length / h), 0, n_steps + 1).astype(jnp.int32)
+    n_q = n_steps // _LENGTH_BUCKET + 2
+    if n_q * R < 2**31:
+        q = jnp.clip(jnp.ceil(length / (h * _LENGTH_BUCKET)), 0, n_q - 1).astype(jnp.int32)
         idx = jnp.sort(q * R + ray) % R
     else:
         _, idx = jax.lax.sort_key_val(length, ray)
-    pt, d = p[idx // D], dirs[idx % D]
+    pt, d = p[idx % P], dirs[idx // P]
     tn, ln = t_near.reshape(-1)[idx], length[idx]
     vs = volume.voxel_size
     start = (pt + tn[:, None] * d - volume.bbox_min) / vs - 0.5
     return idx, start.T, (d / vs).T, ln
+
+
+def _morton_order(volume, points):
+    """Permutation ``(n,)`` that sorts ``points`` along a Z-order curve over the box
+    (10 bits per axis), so that a chunk holds nearby points."""
+    u = (points - volume.bbox_min) / (volume.bbox_max - volume.bbox_min)
+    q = jnp.clip(u * 1024, 0, 1023).astype(jnp.int32)
+
+    def spread(x):  # 10 bits -> every third bit of 30
+        x = (x | (x << 16)) & 0x030000FF
+        x = (x | (x << 8)) & 0x0300F00F
+        x = (x | (x << 4)) & 0x030C30C3
+        return (x | (x << 2)) & 0x09249249
+
+    code = spread(q[:, 0]) << 2 | spread(q[:, 1]) << 1 | spread(q[:, 2])
+    return jnp.argsort(code)
 
 
 def _march_block(flat, shape, start, dv, length, h):
@@ -234,9 +258,12 @@ def _tau_fast_impl(volume, points, dirs, step, n_steps, chunk, block):
             lambda a: _march_block(flat, volume.shape, a[0], a[1], a[2], h), (st, dvs, ln))
         tau = jnp.zeros(R, points.dtype).at[idx].set(tau_s.reshape(-1)[:R],
                                                      unique_indices=True)
-        return tau.reshape(chunk, D)
+        return tau.reshape(D, chunk).T
 
-    return volume.sigma_scale * _chunked(fn, points, chunk)
+    order = _morton_order(volume, points)
+    tau = _chunked(fn, points[order], chunk)
+    tau = jnp.zeros_like(tau).at[order].set(tau, unique_indices=True)
+    return volume.sigma_scale * tau
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5, 6))
@@ -401,7 +428,7 @@ def dense_grid_naive(volume: Volume, resolution, bands: int, **kw) -> Float[Arra
     return t.reshape(g.shape[:3] + (t.shape[-1],))
 
 
-def _sweep_axis(volume, flat, res, axis, dirs, signs, Yw, substeps):
+def _sweep_axis(volume, flat, res, axis, dirs, signs, Yw, step):
     """Optical-depth sweeps for the directions ``dirs`` ``(G, 3)`` whose dominant axis
     (in cell units) is ``axis``; ``signs`` ``(G,)`` is the sign of that component.
     Returns ``Σ_d w_d V_d Y_d`` on the grid, ``(gx, gy, gz, K)``."""
@@ -423,13 +450,14 @@ def _sweep_axis(volume, flat, res, axis, dirs, signs, Yw, substeps):
         # Segment integrals at every node: midpoint rule, up to the box exit.
         _, tf = ray_box(g, d, lo, hi)
         seg_len = jnp.clip(jnp.minimum(tf, delta), 0.0, None).reshape(-1)
-        hs = seg_len / substeps
+        n_sub = jnp.ceil(delta / step).astype(jnp.int32)  # this direction's substeps
+        hs = seg_len / n_sub.astype(dt)
         dvs = jnp.broadcast_to((d / volume.voxel_size)[:, None], st.shape)
 
         def sub(j, acc_s):
             return acc_s + hs * _lookup(flat, volume.shape, st, dvs, (j + 0.5) * hs)
 
-        seg = jax.lax.fori_loop(0, substeps, sub, jnp.zeros(ra * rb * rc, dt))
+        seg = jax.lax.fori_loop(0, n_sub, sub, jnp.zeros(ra * rb * rc, dt))
         seg = seg.reshape(ra, rb, rc)
         alive = (tf > delta).astype(dt)  # the landing point is still inside the box
         # Sweep from the exit side: reverse the slice order when the ray goes up.
@@ -484,8 +512,8 @@ def _lookup(flat, shape, start, dv, mid):
     return c0 + (c1 - c0) * fz
 
 
-@functools.partial(jax.jit, static_argnames=("res", "bands", "groups", "substeps"))
-def _sweep_jit(volume, dirs, weights, res, bands, groups, substeps):
+@functools.partial(jax.jit, static_argnames=("res", "bands", "groups"))
+def _sweep_jit(volume, dirs, weights, step, res, bands, groups):
     flat = _padded_flat(volume.density)
     Yw = sh_basis(dirs, bands) * weights[:, None]
     out = jnp.zeros(res + (bands * bands,), dirs.dtype)
@@ -493,7 +521,7 @@ def _sweep_jit(volume, dirs, weights, res, bands, groups, substeps):
         idx = np.asarray(idx)
         d = dirs[idx]
         out = out + _sweep_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]), Yw[idx],
-                                substeps)
+                                jnp.asarray(step, dirs.dtype))
     return out
 
 
@@ -508,8 +536,8 @@ def dense_grid_sweep(volume: Volume, resolution, bands: int, *,
         bands: SH bands (static).
         directions, rule: the sphere quadrature, as in `transfer_at`.
         step: the longest midpoint substep of each slice-to-slice segment, in world
-            units (default `default_step`); the substep count is
-            ``ceil(sqrt(3) * max cell / step)`` (static).
+            units (default `default_step`); direction ``d`` takes
+            ``ceil(Δ_d / step)`` substeps (`sweep_lookups`).
 
     Returns:
         ``(gx, gy, gz, bands**2)`` in the volume's dtype, for `shfit.fields.DenseGrid`.
@@ -530,9 +558,21 @@ def dense_grid_sweep(volume: Volume, resolution, bands: int, *,
         idx = np.nonzero(dom == axis)[0]
         if idx.size:
             groups.append((axis, tuple(int(i) for i in idx)))
-    max_delta = float(np.max(cell) * math.sqrt(3.0))
-    substeps = max(1, int(math.ceil(max_delta / step)))
-    return _sweep_jit(volume, dirs, w, res, bands, tuple(groups), substeps)
+    return _sweep_jit(volume, dirs, w, step, res, bands, tuple(groups))
+
+
+def sweep_lookups(volume: Volume, resolution, *, directions: int = DEFAULT_DIRECTIONS,
+                  step: float | None = None, rule: str = "fibonacci") -> int:
+    """Trilinear lookups `dense_grid_sweep` makes: nodes x Σ_dirs ceil(Δ_d / step),
+    with ``Δ_d`` the slice-to-slice ray length of direction ``d``."""
+    res = _check_resolution(resolution)
+    step = _check_step(step, volume, "sweep_lookups")
+    d = np.abs(np.asarray(sphere_rule(int(directions), rule, jnp.float32)[0], np.float64))
+    cell = (np.asarray(volume.bbox_max, np.float64) - np.asarray(volume.bbox_min, np.float64)) \
+        / np.asarray(res)
+    dom = np.argmax(d / cell, axis=1)
+    delta = cell[dom] / d[np.arange(len(d)), dom]
+    return int(np.prod(res)) * int(np.ceil(delta / step).sum())
 
 
 def dense_field(volume: Volume, resolution, bands: int, *, method: str = "sweep", **kw):

@@ -1,0 +1,225 @@
+"""Benchmark: density lookups per second of the visibility march and the dense grids.
+
+Run:  python experiments/bench_visibility.py [--quick]
+Writes experiments/results/bench_visibility.json (atomically) and prints a table.
+
+Units. A *lookup* is one trilinear density evaluation (eight gathers and seven
+lerps). For `transfer_at` the count is ``Σ_rays ceil(len_inside_box / step)``
+(`shfit.visibility.count_lookups`): the midpoints the march actually needs; block
+padding (rays of a block that finished before the block's longest) is not counted.
+``full_steps`` is also given: points x directions x ceil(diag / step), the count the
+naive fixed-trip march pays whatever the ray's length (the old figure). For the swept
+dense grid, lookups are nodes x Σ_dirs substeps (`shfit.visibility.sweep_lookups`;
+plus one bilinear slice lookup per node and direction, not counted);
+``march_equiv_Mps`` is the naive march's lookup count for the same grid divided by
+the sweep's time.
+
+At the paper size the naive dense grid is timed on 2048 random nodes and
+extrapolated to the whole grid by the lookup count (``extrapolated: true``).
+
+Timing: the first call is compile + run; run time is the best of ``--repeats`` later
+calls; compile time is first-call minus run time. The gather limit is a jitted loop
+of random scalar gathers from a float32 array the size of the padded density grid.
+
+Convergence (4 bands, sphere_cloud): relative RMS of ``t`` at points in the box
+against a reference, (a) vs directions at the default step (reference 4096
+directions), (b) vs step at 256 directions (reference step 1/8 voxel).
+
+Machine: whatever runs it (recorded in the JSON); the figures quoted in the module
+docstring of `shfit.visibility` come from the 2-core CPU box.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from shfit import visibility as vis
+from shfit.scenes import PAPER_RESOLUTION, make_scene
+from shfit.sh import sphere_rule
+
+OUT = Path(__file__).resolve().parent / "results" / "bench_visibility.json"
+
+
+@contextlib.contextmanager
+def x64(on):
+    prev = jax.config.read("jax_enable_x64")
+    jax.config.update("jax_enable_x64", bool(on))
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", prev)
+
+
+def timed(fn, repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        runs.append(time.perf_counter() - t0)
+    run = min(runs)
+    return run, max(first - run, 0.0)
+
+
+def gather_limit(n_elems, repeats, R=65536, S=64):
+    """Random scalar gathers per second from a float32 array of ``n_elems``."""
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.random(n_elems, np.float32))
+    idx = jnp.asarray(rng.integers(0, n_elems, R), jnp.int32)
+
+    @jax.jit
+    def loop(a, idx):
+        def body(j, acc):
+            i = (idx + j * 7919) % n_elems
+            return acc + a.at[i].get(mode="promise_in_bounds")
+        return jax.lax.fori_loop(0, S, body, jnp.zeros(R, jnp.float32))
+
+    run, _ = timed(lambda: loop(a, idx), repeats)
+    return R * S / run / 1e6
+
+
+def cloud_points(vol, n, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(np.asarray(vol.bbox_min), np.asarray(vol.bbox_max), (n, 3))
+
+
+def bench_transfer(vol, n_points, dtype, repeats, directions=256, bands=4):
+    if dtype == "float64":
+        vol = vol.replace(density=jnp.asarray(vol.density, jnp.float64))
+    pts = jnp.asarray(cloud_points(vol, n_points), vol.density.dtype)
+    dirs, _ = sphere_rule(directions)
+    step = vis.default_step(vol)
+    lookups = vis.count_lookups(vol, pts, dirs, step=step)
+    full = n_points * directions * vis._num_steps(vol, step)
+    run, comp = timed(lambda: vis.transfer_at(vol, pts, bands, directions=directions), repeats)
+    return dict(method="transfer_at", shape=list(vol.shape), dtype=dtype, points=n_points,
+                directions=directions, bands=bands, lookups=lookups, full_steps=full,
+                run_s=run, compile_s=comp, Mlookups_per_s=lookups / run / 1e6,
+                full_steps_Mps=full / run / 1e6)
+
+
+def bench_dense(vol, res, method, dtype, repeats, directions=256, bands=4, sample=None):
+    """Time one dense-grid build. With ``sample`` (naive only), time `transfer_at` on
+    that many random grid nodes and extrapolate to the whole grid by the lookup count
+    (the naive build is `transfer_at` over the nodes, so its rate is the same)."""
+    if dtype == "float64":
+        vol = vol.replace(density=jnp.asarray(vol.density, jnp.float64))
+    res = tuple(res)
+    dirs, _ = sphere_rule(directions)
+    step = vis.default_step(vol)
+    g = np.asarray(vis.grid_points(vol, res)).reshape(-1, 3)
+    march = vis.count_lookups(vol, g, dirs, step=step)
+    extrapolated = False
+    if method == "naive" and sample is not None and sample < len(g):
+        sub = g[np.random.default_rng(5).choice(len(g), sample, replace=False)]
+        sub = jnp.asarray(sub, vol.density.dtype)
+        run, comp = timed(lambda: vis.transfer_at(vol, sub, bands, directions=directions),
+                          repeats)
+        run *= march / vis.count_lookups(vol, sub, dirs, step=step)
+        lookups, extrapolated = march, True
+    elif method == "naive":
+        fn = lambda: vis.dense_grid_naive(vol, res, bands, directions=directions)
+        lookups = march
+        run, comp = timed(fn, repeats)
+    else:
+        fn = lambda: vis.dense_grid_sweep(vol, res, bands, directions=directions)
+        lookups = vis.sweep_lookups(vol, res, directions=directions, step=step)
+        run, comp = timed(fn, repeats)
+    return dict(method=f"dense_{method}", shape=list(vol.shape), grid=list(res), dtype=dtype,
+                directions=directions, bands=bands, lookups=lookups, run_s=run,
+                compile_s=comp, Mlookups_per_s=lookups / run / 1e6,
+                march_equiv_Mps=march / run / 1e6, extrapolated=extrapolated)
+
+
+def rel_rms(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.sqrt(np.sum((a - b) ** 2) / np.sum(b**2)))
+
+
+def convergence(res, n_points, dir_list, step_list, bands=4):
+    vol = make_scene("sphere_cloud", res).volume
+    pts = jnp.asarray(cloud_points(vol, n_points, seed=7), jnp.float32)
+    vox = float(np.min(np.asarray(vol.voxel_size)))
+    h = vis.default_step(vol)
+    ref_d = vis.transfer_at(vol, pts, bands, directions=4096, step=h)
+    by_dirs = [dict(directions=n, rel_rms=rel_rms(
+        vis.transfer_at(vol, pts, bands, directions=n, step=h), ref_d)) for n in dir_list]
+    ref_s = vis.transfer_at(vol, pts, bands, directions=256, step=vox / 8)
+    by_step = [dict(step_voxels=s, rel_rms=rel_rms(
+        vis.transfer_at(vol, pts, bands, directions=256, step=s * vox), ref_s))
+        for s in step_list]
+    return dict(scene="sphere_cloud", shape=list(vol.shape), bands=bands, points=n_points,
+                by_directions=dict(reference="fibonacci 4096, step 0.5 voxel", rows=by_dirs),
+                by_step=dict(reference="256 directions, step 1/8 voxel", rows=by_step))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small smoke run (< 1 minute)")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args()
+    q = args.quick
+    rows, gathers = [], []
+    sizes = [(24, 24, 24)] if q else [(64, 64, 64), PAPER_RESOLUTION]
+    for shape in sizes:
+        vol = make_scene("sphere_cloud", shape).volume
+        n_pad = int(np.prod(np.asarray(shape) + 1))
+        gathers.append(dict(shape=list(shape), elems=n_pad,
+                            Mgathers_per_s=gather_limit(n_pad, args.repeats)))
+        paper = tuple(shape) == tuple(PAPER_RESOLUTION)
+        for dtype in ("float32", "float64"):
+            with x64(dtype == "float64"):
+                n = 64 if q else (512 if paper else 2048)
+                rows.append(bench_transfer(vol, n, dtype, args.repeats))
+                print(_fmt(rows[-1]), flush=True)
+        grids = [(8, 8, 8)] if q else ([(32, 32, 32), (51, 43, 80)] if paper else [(16, 16, 16)])
+        for res in grids:
+            for method in ("sweep", "naive"):
+                rows.append(bench_dense(vol, res, method, "float32", 1 if paper else
+                                        args.repeats, sample=2048 if paper else None))
+                print(_fmt(rows[-1]), flush=True)
+    conv = convergence(24 if q else 64, 32 if q else 128,
+                       [64, 256] if q else [64, 128, 256, 512, 1024],
+                       [1.0, 0.5] if q else [2.0, 1.0, 0.5, 0.25])
+    result = dict(machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
+                               jax=jax.__version__, backend=jax.default_backend()),
+                  quick=q, gather_limit=gathers, rows=rows, convergence=conv)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, args.out)
+    print()
+    for g in gathers:
+        print(f"gather limit {g['shape']}: {g['Mgathers_per_s']:.0f} M gathers/s "
+              f"(a trilinear lookup is 8 gathers)")
+    for r in conv["by_directions"]["rows"]:
+        print(f"directions {r['directions']:5d}: rel RMS {r['rel_rms']:.4f}")
+    for r in conv["by_step"]["rows"]:
+        print(f"step {r['step_voxels']:5.2f} vox: rel RMS {r['rel_rms']:.5f}")
+    print(f"wrote {args.out}")
+
+
+def _fmt(r):
+    extra = (f" grid={'x'.join(map(str, r['grid']))} march-equiv {r['march_equiv_Mps']:8.1f} M/s"
+             + (" (extrapolated)" if r.get("extrapolated") else "")
+             if "grid" in r else f" full-steps {r['full_steps_Mps']:7.1f} M/s")
+    return (f"{r['method']:13s} {'x'.join(map(str, r['shape'])):12s} {r['dtype']:7s} "
+            f"run {r['run_s']:8.3f}s compile {r['compile_s']:6.2f}s "
+            f"{r['Mlookups_per_s']:7.1f} M lookups/s{extra}")
+
+
+if __name__ == "__main__":
+    main()
