@@ -17,6 +17,10 @@ the sweep's time.
 At the paper size the naive dense grid is timed on 2048 random nodes and
 extrapolated to the whole grid by the lookup count (``extrapolated: true``).
 
+``lookups_per_gather`` divides a row's rate by the gather limit measured in the same
+run on the same grid size: a figure that survives a loaded machine (a lookup costs
+eight gathers, so 1/8 would be the rate of eight independent random gathers).
+
 Timing: the first call is compile + run; run time is the best of ``--repeats`` later
 calls; compile time is first-call minus run time. The gather limit is a jitted loop
 of random scalar gathers from a float32 array the size of the padded density grid.
@@ -191,6 +195,9 @@ def main():
                 rows.append(bench_dense(vol, res, method, "float32", 1 if paper else
                                         args.repeats, sample=2048 if paper else None))
                 print(_fmt(rows[-1]), flush=True)
+    limit = {tuple(g["shape"]): g["Mgathers_per_s"] for g in gathers}
+    for r in rows:  # load-independent figure: lookups per random gather of the same run
+        r["lookups_per_gather"] = r["Mlookups_per_s"] / limit[tuple(r["shape"])]
     conv = convergence(24 if q else 64, 32 if q else 128,
                        [64, 256] if q else [64, 128, 256, 512, 1024],
                        [1.0, 0.5] if q else [2.0, 1.0, 0.5, 0.25])

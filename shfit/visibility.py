@@ -26,11 +26,14 @@ array is built from ``volume.density`` inside the traced function), so forward a
 reverse mode work in the points and in the density. Reverse mode stores that fixed
 march's residuals: keep the point count modest when you take gradients.
 
-**Defaults** (measured on ``sphere_cloud`` 64^3 at 4 bands, relative RMS of ``t``
-against a 4096-direction, quarter-voxel-step reference over 128 points in the
-cloud's box; `experiments/bench_visibility.py` ``convergence``): ``directions=256``
-(spherical Fibonacci) gives about 1% and dominates; ``step`` = half a voxel adds
-about 0.1%. See `DEFAULT_DIRECTIONS` and `DEFAULT_STEP_VOXELS`.
+**Defaults** (measured by `experiments/bench_visibility.py`, ``convergence``:
+``sphere_cloud`` 64^3, 4 bands, 128 points uniform in the box, relative RMS of ``t``).
+Against 4096 directions at the default step, Fibonacci rules of 64 / 128 / 256 / 512 /
+1024 directions err by 4.9% / 2.2% / 1.0% / 0.49% / 0.17% (about ``1/n``); against a
+1/8-voxel step at 256 directions, steps of 2 / 1 / 0.5 / 0.25 voxels err by
+0.28% / 0.063% / 0.016% / 0.003% (second order). So ``directions=256`` (1%) and
+``step`` = half a voxel (0.02%, negligible beside the directions) are the defaults:
+`DEFAULT_DIRECTIONS`, `DEFAULT_STEP_VOXELS`.
 
 **Lookup count** (the benchmark's unit): one trilinear density lookup per marched
 midpoint, ``Σ_rays ceil(len_inside_box / h)`` (`count_lookups`); block padding is not

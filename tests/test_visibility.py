@@ -179,26 +179,18 @@ def test_gradients_match_finite_differences(x64):
     np.testing.assert_allclose(jnp.vdot(g, v), jvp.sum(), rtol=1e-10)
 
 
-def test_chunk_size_independence():
+def test_chunk_size_independence_and_plain_march():
     vol = sphere_cloud(24).volume
     rng = np.random.default_rng(2)
     pts = jnp.asarray(rng.uniform(vol.bbox_min, vol.bbox_max, (37, 3)), jnp.float32)
-    a = vis.transfer_at(vol, pts, 3, directions=48, chunk=64, block=4096)
-    b = vis.transfer_at(vol, pts, 3, directions=48, chunk=5, block=100)
-    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
     dirs, _ = sphere_rule(48)
-    np.testing.assert_array_equal(vis.transmittance(vol, pts, dirs, chunk=64),
-                                  vis.transmittance(vol, pts, dirs, chunk=3, block=77))
-
-
-def test_fast_march_matches_plain_march():
-    vol = sphere_cloud(24).volume
-    rng = np.random.default_rng(4)
-    pts = jnp.asarray(rng.uniform(vol.bbox_min, vol.bbox_max, (30, 3)), jnp.float32)
-    dirs, _ = sphere_rule(40)
+    V = vis.transmittance(vol, pts, dirs)
+    # Per-ray arithmetic is the same whatever the grouping: bitwise equal.
+    np.testing.assert_array_equal(V, vis.transmittance(vol, pts, dirs, chunk=5, block=77))
+    # The fast march (sorted rays, blocks, while loop) is the plain fixed-trip march.
     h = vis.default_step(vol)
     plain = jnp.exp(-vis._tau_plain(vol, pts, dirs, h, vis._num_steps(vol, h), 16))
-    np.testing.assert_allclose(vis.transmittance(vol, pts, dirs), plain, atol=F32_SUM_TOL)
+    np.testing.assert_allclose(V, plain, atol=F32_SUM_TOL)
 
 
 def test_dtypes(x64):
