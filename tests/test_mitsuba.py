@@ -1,0 +1,321 @@
+"""Our reference renderer against Mitsuba 3 on the same scene (shfit.mitsuba).
+
+Conventions, each pinned by one test (see shfit/mitsuba.py's docstring):
+
+- envmap frame, handedness and texel layout: `test_envmap_matches_radiance` (Mitsuba's
+  emitter evaluated in world directions equals `Environment.radiance`, any map);
+- camera: `test_camera_matches_rays` (Mitsuba's pixel-centre rays are our rays);
+- film orientation and the whole path without a medium:
+  `test_background_matches_radiance`;
+- grid layout ``(z, y, x)``, cell-centred voxels, ``to_world`` placement, a ``.vol``
+  file's bbox being ignored: `test_grid_convention`, `test_vol_file_equals_memory`;
+- ``volpath`` depth: `test_max_depth_semantics` (1 = attenuated background only,
+  3 adds light that 2 does not, so 2 is single scattering).
+
+**The agreement invariant** (`test_agreement`). Mitsuba renders ``SEEDS`` independent
+images of ``SPP`` samples each; per pixel and channel we take their mean ``m`` and
+standard error ``se`` (sample std over seeds / sqrt(SEEDS), 15 degrees of freedom).
+Our image ``r`` is `shfit.mitsuba.pixel_average_reference` (our reference on a
+``SUPERSAMPLE^2`` sub-pixel grid, box-filtered like Mitsuba's film). Our own error gets
+a budget ``b = REF_REL_BIAS * r + FOOTPRINT_FACTOR * |Δ r_fine| / 24`` (the relative
+quadrature bias of the reference at the test's directions and steps, measured against
+a converged reference, see `REF_REL_BIAS`; plus the residual pixel-footprint error of
+the sub-pixel average estimated from the fine image's discrete Laplacian), Mitsuba's
+``se`` is pooled (at least its 3x3 neighbourhood's largest: see
+`shfit.mitsuba.agreement`), and
+``z = (r - m) / sqrt(se^2 + b^2)``. The test passes when
+
+1. at least `MIN_PASS_FRACTION` of the pixel-channels have ``|z| <= Z_PASS``
+   (``Z_PASS = 3``: a t-distribution with 15 dof puts 99.1% inside; the slack covers
+   the heavy tails of delta tracking, whose sample variance collapses to zero in faint
+   pixels where no seed happened to collide);
+2. no pixel-channel is a gross outlier: ``|z| > Z_MAX`` *and* ``|r - m|`` above
+   `OUTLIER_REL` of the image's mean radiance (a misplaced feature, not a rare event);
+3. the image as a whole has no brightness bias: the summed difference over the pixels
+   the medium covers is within ``Z_GLOBAL`` standard errors plus `GLOBAL_REL_BIAS` of
+   the summed radiance plus the signed footprint residual.
+
+Sensitivity (measured on the blob at these settings): Mitsuba at albedo 0.9 against
+ours at 0.85 (a 5.6% error in the scattered light) fails check 3 (summed difference
+-3.9 against a bound of 2.0); ours at 0.9 passes (0.48).
+
+On failure the test writes our image, Mitsuba's mean and ``|difference|`` (EXR and PNG)
+under pytest's ``tmp_path`` and prints the folder.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+mi = pytest.importorskip("mitsuba")
+
+from conftest import shared_file  # noqa: E402
+
+from shfit import mitsuba as sm  # noqa: E402
+from shfit.lighting import Environment, constant, sky  # noqa: E402
+from shfit.render import Camera, render_reference  # noqa: E402
+from shfit.scenes import empty_scene, gaussian_blob, make_scene  # noqa: E402
+from shfit.volume import Volume, normalized_box, resampled, sample_density, y_up_to_z_up  # noqa: E402
+
+VARIANT = "scalar_rgb"
+
+#: Mitsuba renders per scene and samples per pixel in each (independent seeds).
+SEEDS = 16
+SPP = 16
+#: Image size of the agreement tests, and our sub-pixel grid per pixel.
+SIZE = 24
+SUPERSAMPLE = 2
+#: Our reference's directions in the agreement tests.
+DIRECTIONS = 128
+#: Relative bias budget of our reference per pixel at ``DIRECTIONS`` directions and the
+#: default half-voxel steps. Measured (2-core CPU, float32, this test's scenes, camera
+#: and sky, 24^2 with 2x2 sub-pixels) against the same reference at 1024 directions:
+#: per-pixel relative difference p99 0.27% (blob), 1.85% (sphere_cloud), max 2.9%.
+REF_REL_BIAS = 0.02
+#: The same for the image as a whole (the signed sum over the pixels): measured
+#: -0.009% (blob) and -0.009% (sphere_cloud); the budget is 20 times that.
+GLOBAL_REL_BIAS = 2e-3
+#: Safety factor on the Laplacian estimate of the residual footprint error (the
+#: estimate is exact for a quadratic image and rough at silhouettes).
+FOOTPRINT_FACTOR = 2.0
+Z_PASS = 3.0
+MIN_PASS_FRACTION = 0.97
+Z_MAX = 6.0
+OUTLIER_REL = 0.05
+Z_GLOBAL = 4.0
+
+#: Float32 round-off of Mitsuba's bilinear envmap lookup against ours (both float32).
+ENV_RTOL = 1e-5
+#: Background-only renders: Mitsuba's footprint average of a smooth map (64 random
+#: samples a pixel) against our 8x8 sub-pixel average; the map varies by <= ~5% across a
+#: pixel, so the sampling noise is well below 1%. A mirrored or rotated map is off by
+#: tens of percent.
+BACKGROUND_RTOL = 1e-2
+#: Mitsuba's gridvolume against our trilinear lookup (float32).
+GRID_ATOL = 1e-5
+
+
+def _sky(height=48):
+    return sky((0.2, 0.4, 1.0), (0.9, 0.8, 0.7), (0.3, 0.2, 0.1), sun_dir=(0.3, -0.5, 0.6),
+               sun_size_deg=10.0, sun_strength=3.0, height=height, width=2 * height)
+
+
+def _smooth_env(height=16):
+    """A smooth map with no symmetry: a mirror or a quarter turn changes it a lot."""
+    from shfit.lighting import pixel_directions
+
+    d = pixel_directions(height, 2 * height)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    base = 1.0 + 0.6 * x + 0.3 * y + 0.45 * z + 0.2 * x * y
+    rgb = np.stack([base, 1.0 + 0.5 * y - 0.2 * z, 1.2 - 0.4 * x + 0.3 * z], -1)
+    return Environment(np.asarray(rgb, np.float32))
+
+
+def _camera(size=SIZE):
+    return Camera((0.0, -3.5, 0.8), (0.0, 0.0, 0.0), fov=40.0, width=size, height=size)
+
+
+# --------------------------------------------------------------------------------------
+# Conventions
+
+
+def test_envmap_matches_radiance():
+    rng = np.random.default_rng(0)
+    env = Environment(rng.uniform(0.1, 2.0, (6, 10, 3)).astype(np.float32))
+    d = sm.to_mitsuba_dict(empty_scene(4).volume, env, _camera(4), variant_hint=VARIANT)
+    emitter = mi.load_dict(d["emitter"])
+    dirs = rng.normal(size=(200, 3))
+    dirs[:4] = [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0]]
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs[4:8] = [[1e-3, 0, 1], [0, -1e-3, -1], [-1, 1e-4, 0], [-1, -1e-4, 0]]  # seam, poles
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    ours = np.asarray(env.radiance(dirs.astype(np.float32)))
+    si = mi.SurfaceInteraction3f()
+    theirs = np.zeros_like(ours)
+    for i, w in enumerate(dirs):
+        si.wi = mi.Vector3f(*(-w))
+        theirs[i] = np.asarray(emitter.eval(si))
+    np.testing.assert_allclose(theirs, ours, rtol=ENV_RTOL, atol=ENV_RTOL)
+
+
+def test_camera_matches_rays():
+    cam = Camera((0.5, -3.0, 1.2), (0.1, 0.2, -0.1), fov=50.0, width=8, height=6)
+    d = sm.to_mitsuba_dict(empty_scene(4).volume, constant(1.0), cam, variant_hint=VARIANT)
+    sensor = mi.load_dict(d["sensor"])
+    _, ours = cam.rays()
+    ours = np.asarray(ours)
+    origin = np.asarray(cam.origin)
+    for r in range(cam.height):
+        for c in range(cam.width):
+            pos = mi.Point2f((c + 0.5) / cam.width, (r + 0.5) / cam.height)
+            ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
+            np.testing.assert_allclose(np.asarray(ray.d), ours[r, c], atol=1e-6)
+            # Mitsuba starts the ray on the near-clip plane, on our ray.
+            off = np.asarray(ray.o) - origin
+            np.testing.assert_allclose(off - np.dot(off, ours[r, c]) * ours[r, c], 0,
+                                       atol=1e-6)
+
+
+@pytest.mark.parametrize("target", [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (-1.0, 0.3, -0.5),
+                                    (0.2, -1.0, 0.6)])
+def test_background_matches_radiance(target):
+    env = _smooth_env()
+    origin = np.array([0.0, 0.0, 3.0])  # outside the (empty) box
+    cam = Camera(origin, origin + np.asarray(target), fov=60.0, width=12, height=8)
+    img = sm.render_mitsuba(empty_scene(4).volume, env, cam, spp=64, seed=1,
+                            max_depth=1, variant=VARIANT)
+    s = 8
+    fine = Camera(cam.origin, cam.target, fov=cam.fov, width=12 * s, height=8 * s)
+    _, d = fine.rays()
+    ours = np.asarray(env.radiance(d)).reshape(8, s, 12, s, 3).mean((1, 3))
+    np.testing.assert_allclose(img, ours, rtol=BACKGROUND_RTOL)
+
+
+def test_grid_convention(tmp_path):
+    rng = np.random.default_rng(1)
+    vol = Volume(rng.uniform(0, 1, (5, 4, 3)).astype(np.float32), (-1.0, -0.5, 0.2),
+                 (0.8, 1.5, 0.9), sigma_scale=2.0)
+    pts = rng.uniform(np.asarray(vol.bbox_min), np.asarray(vol.bbox_max), (300, 3))
+    ours = np.asarray(sample_density(vol, pts.astype(np.float32)))
+    for tmpdir in (None, tmp_path):
+        d = sm.to_mitsuba_dict(vol, constant(1.0), _camera(4), variant_hint=VARIANT,
+                               tmpdir=tmpdir)
+        grid = mi.load_dict(d["medium_box"]["interior"]["sigma_t"])
+        it = mi.Interaction3f()
+        theirs = np.empty(len(pts))
+        for i, p in enumerate(pts):
+            it.p = mi.Point3f(*p)
+            theirs[i] = grid.eval_1(it)
+        np.testing.assert_allclose(theirs, ours, atol=GRID_ATOL)
+    # The boundary cube is the volume's box.
+    shape = mi.load_dict(d["medium_box"])
+    bb = shape.bbox()
+    np.testing.assert_allclose(np.asarray(bb.min), np.asarray(vol.bbox_min), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(bb.max), np.asarray(vol.bbox_max), atol=1e-6)
+
+
+def test_vol_file_equals_memory(tmp_path):
+    vol = gaussian_blob(8, sigma_scale=4.0, albedo=(0.9, 0.7, 0.5)).volume
+    cam = _camera(8)
+    a = sm.render_mitsuba(vol, _sky(16), cam, spp=8, seed=3, variant=VARIANT)
+    b = sm.render_mitsuba(vol, _sky(16), cam, spp=8, seed=3, variant=VARIANT,
+                          tmpdir=tmp_path)
+    assert (tmp_path / "volume.vol").is_file() and (tmp_path / "envmap.exr").is_file()
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_max_depth_semantics():
+    vol = gaussian_blob(12, sigma_scale=10.0, albedo=1.0).volume
+    env = constant(1.0)
+    cam = _camera(12)
+    kw = dict(spp=8, seeds=range(SEEDS), variant=VARIANT)
+    d1 = sm.render_mitsuba_seeds(vol, env, cam, max_depth=1, **kw)
+    # max_depth=1: the background attenuated by the medium, nothing scattered in.
+    ours_t = sm.pixel_average_reference(vol.replace(albedo=0.0), env, cam,
+                                        supersample=SUPERSAMPLE, directions=16)
+    a = sm.agreement(ours_t, d1, bias=1e-3 * ours_t, z_pass=Z_PASS,
+                     min_pass_fraction=MIN_PASS_FRACTION, z_max=math.inf)
+    assert a["passed"], {k: v for k, v in a.items() if np.ndim(v) == 0}
+    # max_depth=3 adds double scattering that max_depth=2 lacks (albedo 1, dense blob).
+    d2 = sm.render_mitsuba_seeds(vol, env, cam, max_depth=2, **kw)
+    d3 = sm.render_mitsuba_seeds(vol, env, cam, max_depth=3, **kw)
+    m2, m3 = d2.mean(), d3.mean()
+    se = math.sqrt((d2.mean(axis=(1, 2, 3)).var(ddof=1)
+                    + d3.mean(axis=(1, 2, 3)).var(ddof=1)) / SEEDS)
+    assert m3 - m2 > 10 * se, (m2, m3, se)
+    assert m2 > d1.mean() + 10 * se  # and 2 adds single scattering to 1
+
+
+def test_bad_input():
+    vol = empty_scene(4).volume
+    with pytest.raises(ValueError, match="inside the volume"):
+        sm.to_mitsuba_dict(vol, constant(1.0), Camera((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
+    with pytest.raises(ValueError, match="spp"):
+        sm.to_mitsuba_dict(vol, constant(1.0), _camera(4), spp=0)
+    with pytest.raises(ValueError, match="env"):
+        sm.to_mitsuba_dict(vol, np.ones((4, 8, 3)), _camera(4))
+    with pytest.raises(ValueError, match="variant"):
+        sm.to_mitsuba_dict(vol, constant(1.0), _camera(4), variant_hint="no_such_variant")
+    with pytest.raises(ValueError, match="seeds"):
+        sm.render_mitsuba_seeds(vol, constant(1.0), _camera(4), spp=1, seeds=[1, 1])
+
+
+# --------------------------------------------------------------------------------------
+# Agreement
+
+
+def _wdas():
+    path = shared_file("wdas_cloud_sixteenth.vdb")
+    from shfit.io import load_volume
+
+    vol = normalized_box(y_up_to_z_up(load_volume(path)))
+    return resampled(vol, 48).replace(sigma_scale=16.0, albedo=0.95)
+
+
+SCENES = {
+    "gaussian_blob": lambda: gaussian_blob(24, sigma_scale=8.0, albedo=0.9).volume,
+    "sphere_cloud": lambda: make_scene("sphere_cloud", 32).volume,
+    "wdas_cloud": _wdas,
+}
+
+
+def _footprint_residual(fine: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Residual footprint error of an ``s x s`` sub-pixel average: the midpoint rule
+    over a sub-pixel misses ``h^2/24 ∇²I``, i.e. ``Δ fine / 24`` with the fine image's
+    discrete Laplacian. Returns its per-pixel mean of ``|.|`` and its signed mean."""
+    p = np.pad(fine, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    lap = (p[2:, 1:-1] + p[:-2, 1:-1] + p[1:-1, 2:] + p[1:-1, :-2] - 4 * p[1:-1, 1:-1]) / 24
+    H, W = fine.shape[0] // s, fine.shape[1] // s
+    return (np.abs(lap).reshape(H, s, W, s, 3).mean(axis=(1, 3)),
+            lap.reshape(H, s, W, s, 3).mean(axis=(1, 3)))
+
+
+def _dump(tmp_path, name, ours, mean):
+    from shfit.io import write_exr, write_png
+
+    out = tmp_path / f"mitsuba_{name}"
+    out.mkdir(parents=True, exist_ok=True)
+    diff = np.abs(ours - mean)
+    for tag, img in (("ours", ours), ("mitsuba", mean), ("absdiff", diff)):
+        write_exr(out / f"{tag}.exr", img)
+        write_png(out / f"{tag}.png", img)
+    print(f"\n[test_mitsuba] images for {name} written to {out}")
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", list(SCENES))
+def test_agreement(name, tmp_path):
+    vol = SCENES[name]()
+    env = _sky()
+    cam = _camera()
+    s = SUPERSAMPLE
+    fine_cam = Camera(cam.origin, cam.target, fov=cam.fov, width=SIZE * s, height=SIZE * s)
+    fine = np.asarray(render_reference(vol, env, fine_cam, directions=DIRECTIONS), np.float64)
+    ours = fine.reshape(SIZE, s, SIZE, s, 3).mean(axis=(1, 3))
+    samples = sm.render_mitsuba_seeds(vol, env, cam, spp=SPP, seeds=range(SEEDS),
+                                      variant=VARIANT)
+    foot_abs, foot = _footprint_residual(fine, s)
+    budget = REF_REL_BIAS * np.abs(ours) + FOOTPRINT_FACTOR * foot_abs
+    a = sm.agreement(ours, samples, bias=budget, z_pass=Z_PASS,
+                     min_pass_fraction=MIN_PASS_FRACTION, z_max=math.inf)
+    diff = ours - a["mean"]
+    gross = (np.abs(a["z"]) > Z_MAX) & (np.abs(diff) > OUTLIER_REL * np.mean(ours))
+    # Global brightness over the pixels the medium covers (background pixels excluded).
+    _, d = cam.rays()
+    covered = np.abs(ours - np.asarray(env.radiance(d))) > 1e-3 * np.mean(ours)
+    g_diff = float(np.sum(diff[covered]))
+    g_se = float(np.sqrt(np.sum(a["se"][covered] ** 2)))
+    g_budget = float(GLOBAL_REL_BIAS * np.sum(ours[covered])
+                     + FOOTPRINT_FACTOR * abs(np.sum(foot[covered])))
+    ok_global = abs(g_diff) <= Z_GLOBAL * g_se + g_budget
+    summary = {k: v for k, v in a.items() if np.ndim(v) == 0}
+    summary.update(gross=int(gross.sum()), global_diff=g_diff, global_se=g_se,
+                   global_budget=g_budget, covered=int(covered.sum()))
+    print(f"\n[test_mitsuba] {name}: {summary}")
+    if not (a["passed"] and not gross.any() and ok_global):
+        _dump(tmp_path, name, ours, a["mean"])
+        pytest.fail(f"{name}: ours and Mitsuba disagree: {summary}")
