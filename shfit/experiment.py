@@ -504,14 +504,15 @@ def run_experiment(cfg: Config, out_dir, *, progress: bool = False, echo: bool =
             with stages.stage("dense"):
                 def compute_dense():
                     res = _dense_resolution(cfg, volume)
-                    field, pre_s, _ = timed(lambda: dense_field(
+                    field, pre_s, pre_comp = timed(lambda: dense_field(
                         volume, res, bands, method=cfg.dense.method, **tkw), repeat=False)
                     err = float(field_rel_rms(field.eval(probes), probe_t))
                     img, run_s, comp_s = timed(lambda: render.render_image(
                         volume, field, light_sh, camera, background=env, **rkw),
                         repeat=True)
                     return dict(storage_bytes=int(field.storage_bytes), precompute_s=pre_s,
-                                render_s=run_s, compile_s=comp_s, field_rel_rms=err,
+                                render_s=run_s, compile_s=comp_s + pre_comp,
+                                field_rel_rms=err, precompute_compile_s=pre_comp,
                                 resolution=list(res), method=cfg.dense.method), np.asarray(img)
 
                 info, img = cached_method("dense", {"sh": None, "visibility": None,
@@ -520,19 +521,22 @@ def run_experiment(cfg: Config, out_dir, *, progress: bool = False, echo: bool =
                 results["dense"], images["dense"] = info, img
 
         if fitted:
-            t0 = time.perf_counter()
             sc = cfg.sampling
             skw = {}
             if sc.strategy == "isosurface":
                 skw = dict(threshold=sc.threshold, inside_fraction=sc.inside_fraction,
                            outside_fraction=sc.outside_fraction)
-            points = place_samples(sc.strategy, volume, sc.count, seed=sc.seed, scene=scene,
-                                   **({"bands": bands} if sc.strategy == "adaptive" else {}),
-                                   **skw)
-            if hasattr(points, "points"):  # adaptive returns a result object
-                points = points.points
-            values = _block(transfer_at(volume, points, bands, **tkw))
-            sample_s = time.perf_counter() - t0
+            if sc.strategy == "adaptive":
+                skw = dict(bands=bands, transfer_kw=tkw)
+
+            def sample_and_integrate():
+                pts = place_samples(sc.strategy, volume, sc.count, seed=sc.seed, scene=scene,
+                                    **skw)
+                pts = getattr(pts, "points", pts)  # adaptive returns a result object
+                return pts, transfer_at(volume, pts, bands, **tkw)
+
+            (points, values), sample_s, sample_comp = timed(sample_and_integrate,
+                                                            repeat=False)
         for model in fitted:
             with stages.stage(f"fit {model}"):
                 field, fit_s, fit_comp = timed(
@@ -543,7 +547,8 @@ def run_experiment(cfg: Config, out_dir, *, progress: bool = False, echo: bool =
                 cond = getattr(field, "cond", None)
                 results[model] = dict(
                     storage_bytes=int(field.storage_bytes), precompute_s=sample_s + fit_s,
-                    render_s=run_s, compile_s=comp_s + fit_comp, field_rel_rms=err,
+                    render_s=run_s, compile_s=comp_s + fit_comp + sample_comp,
+                    field_rel_rms=err,
                     samples=int(points.shape[0]), degree=_field_degree(model, cfg),
                     model=model, strategy=sc.strategy,
                     cond=None if cond is None else float(np.max(np.asarray(cond))),

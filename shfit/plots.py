@@ -58,7 +58,7 @@ def _fitted_points(rows):
     for r in rows:
         for name, m in r["metrics"]["methods"].items():
             if name in FITTED:
-                pts.append(dict(run=r["run_id"], params=r["params"], model=name, **m))
+                pts.append({**m, "run": r["run_id"], "params": r["params"], "model": name})
     return pts
 
 
