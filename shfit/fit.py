@@ -500,20 +500,38 @@ def _wendland_c2(r):
     return s**4 * (4.0 * r + 1.0)
 
 
-def _mls_chunk(q, samples, values, k, degree, margin, ridge, limit):
-    """MLS at normalised queries ``q`` ``(Q, 3)``: returns ``(values (Q, R), cond (Q,))``."""
+def _ridged_lu_solve(A, B, ridge):
+    """Equilibrated LU solve with a fixed relative ridge (no condition estimate): the
+    per-query MLS path, where a batched eigensolve would cost more than the fit."""
+    diag = jnp.diagonal(A)
+    dinv = jnp.where(diag > 0, jax.lax.rsqrt(jnp.where(diag > 0, diag, 1.0)), 1.0)
+    As = A * dinv[:, None] * dinv[None, :]
+    lu = lu_factor(As + ridge * jnp.eye(A.shape[0], dtype=A.dtype))
+    return lu_solve(lu, B * dinv[:, None]) * dinv[:, None]
+
+
+def _mls_chunk(q, samples, values, k, degree, margin, ridge, limit, with_cond=False):
+    """MLS at normalised queries ``q`` ``(Q, 3)``: returns ``(values (Q, R), cond (Q,))``
+    (``cond`` only when ``with_cond``; else zeros)."""
     d2 = (jnp.sum(q * q, -1)[:, None] - 2.0 * q @ samples.T
           + jnp.sum(samples * samples, -1)[None, :])
-    neg, idx = jax.lax.top_k(-d2, k)  # (Q, k), nearest first
+    # The barrier stops XLA:CPU from fusing the (Q, n) distance computation into the
+    # consumers of top_k's outputs (measured 10x slower without it).
+    neg, idx = jax.lax.optimization_barrier(jax.lax.top_k(-d2, k))  # (Q, k), nearest first
     h = margin * jnp.sqrt(jnp.maximum(-neg[:, -1], 0.0))
     h = jnp.maximum(h, jnp.finfo(q.dtype).eps)
     local = (samples[idx] - q[:, None, :]) / h[:, None, None]  # (Q, k, 3)
     w = _wendland_c2(jnp.linalg.norm(local, axis=-1))  # (Q, k)
     P = poly_basis(local, degree, "monomial")  # (Q, k, m)
     Pw = P * w[..., None]
-    A = jnp.einsum("qkm,qkn->qmn", Pw, P)
-    B = jnp.einsum("qkm,qkr->qmr", Pw, values[idx])
-    c, cond, _ = jax.vmap(_equilibrated_solve, (0, 0, None, None))(A, B, ridge, limit)
+    # broadcast-and-sum: XLA:CPU runs tiny batched dot_generals far slower
+    A = jnp.sum(Pw[..., :, None] * P[..., None, :], 1)
+    B = jnp.sum(Pw[..., :, None] * values[idx][..., None, :], 1)
+    if with_cond:
+        c, cond, _ = jax.vmap(_equilibrated_solve, (0, 0, None, None))(A, B, ridge, limit)
+    else:
+        c = jax.vmap(_ridged_lu_solve, (0, 0, None))(A, B, ridge)
+        cond = jnp.zeros(q.shape[0], q.dtype)
     return c[:, 0, :], cond  # monomial basis: p(0) = e_0
 
 
@@ -543,17 +561,18 @@ class MLS(TransferField):
     ridge: float = eqx.field(static=True, default=LOCAL_RIDGE)
     chunk: int = eqx.field(static=True, default=256)
 
-    def _eval_with_cond(self, points):
+    def _eval_with_cond(self, points, with_cond=True):
         points = jnp.asarray(points, self.values.dtype)
         q = (points - self.centre) / self.half
         limit = cond_limit(self.values.dtype)
         return _chunked(lambda x: _mls_chunk(x, self.samples, self.values, self.neighbors,
-                                             self.degree, self.margin, self.ridge, limit),
+                                             self.degree, self.margin, self.ridge, limit,
+                                             with_cond),
                         q, min(self.chunk, max(points.shape[0], 1)))
 
     def eval(self, points: Float[Array, "n 3"]) -> Float[Array, "n K"]:
         """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``)."""
-        v, _ = self._eval_with_cond(points)
+        v, _ = self._eval_with_cond(points, with_cond=False)
         return v.reshape((v.shape[0],) + self.value_shape)
 
     @property
@@ -766,13 +785,17 @@ def _borrow_jit(centres, points, values, weights, cell_size, k, degree, basis):
     cell units): ``(A, B, scale)`` with the support half-width ``scale`` in cells just
     enclosing those samples."""
     d = jnp.max(jnp.abs(points[None] - centres[:, None]) / cell_size, -1)  # (Cb, n)
-    neg, idx = jax.lax.top_k(-d, k)
+    neg, idx = jax.lax.optimization_barrier(jax.lax.top_k(-d, k))
     scale = jnp.maximum(-neg[:, -1], 0.5) * (1.0 + 1e-3)
     u = (points[idx] - centres[:, None]) / (scale[:, None, None] * cell_size)
     P = poly_basis(u, degree, basis)
     Pw = P * weights[idx][..., None]
     return (jnp.einsum("ckm,ckn->cmn", Pw, P), jnp.einsum("ckm,ckr->cmr", Pw, values[idx]),
             scale)
+
+
+#: One equilibrated LU per cell (batched), all right-hand sides of a cell per factor.
+_batched_solve_jit = jax.jit(jax.vmap(_equilibrated_solve, (0, 0, None, None)))
 
 
 def _grid_for(lo, hi, cells):
@@ -899,8 +922,8 @@ def fit_local(points: Float[ArrayLike, "n 3"], values: Float[ArrayLike, "n ..."]
         B = B.at[need].set(Bb[: need.size])
         scale = scale.at[need].set(sb[: need.size])
     limit = cond_limit(dt)
-    coeffs, cond, ridge_used = jax.jit(jax.vmap(_equilibrated_solve, (0, 0, None, None)))(
-        A, B, jnp.asarray(ridge, dt), jnp.asarray(limit, dt))
+    coeffs, cond, ridge_used = _batched_solve_jit(A, B, jnp.asarray(ridge, dt),
+                                                  jnp.asarray(limit, dt))
     borrowed = np.zeros(n_cells, bool)
     borrowed[need] = True
     with warnings.catch_warnings():
