@@ -21,7 +21,9 @@ held-out probes.
 
 Writes ``experiments/results/bench_sampling.json`` (atomically) and prints tables.
 Timings are wall seconds on this machine's CPU (float32); ``fit_s`` includes the
-fit's compilation for each new sample count.
+fit's compilation for each new sample count. ``compile_s`` of a refinement is the first
+solve's wall time minus the second's, so it is ~0 when an earlier scene of the same
+shapes already compiled it, and noisy on a shared, loaded machine.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ def _write_json(path: Path, data) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         json.dump(data, f, indent=1)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
