@@ -73,10 +73,12 @@ DIRECTIONS = 128
 #: Relative bias budget of our reference per pixel at ``DIRECTIONS`` directions and the
 #: default half-voxel steps. Measured (2-core CPU, float32, this test's scenes, camera
 #: and sky, 24^2 with 2x2 sub-pixels) against the same reference at 1024 directions:
-#: per-pixel relative difference p99 0.27% (blob), 1.85% (sphere_cloud), max 2.9%.
+#: per-pixel relative difference p99 0.27% (blob), 1.85% (sphere_cloud), 0.80%
+#: (wdas_cloud at 48 voxels), max 2.9%.
 REF_REL_BIAS = 0.02
 #: The same for the image as a whole (the signed sum over the pixels): measured
-#: -0.009% (blob) and -0.009% (sphere_cloud); the budget is 20 times that.
+#: -0.009% (blob), -0.009% (sphere_cloud), -0.015% (wdas_cloud); the budget is 13 times
+#: the largest.
 GLOBAL_REL_BIAS = 2e-3
 #: Safety factor on the Laplacian estimate of the residual footprint error (the
 #: estimate is exact for a quadratic image and rough at silhouettes).
