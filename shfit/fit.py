@@ -203,6 +203,12 @@ def normalise_box(points: Float[ArrayLike, "n 3"]) -> tuple[Array, Array]:
 # ------------------------------------------------------------------ shared helpers
 
 
+@eqx.filter_jit
+def _eval_jit(field, points):
+    """Every fitted field's ``eval``: one compile per field structure and shape."""
+    return field._eval(points)
+
+
 def _chunked(fn, points, chunk, *extra):
     """``fn(points_chunk, *extra_chunks)`` over padded chunks of the leading axis;
     results concatenated and cut to ``n``. Padding repeats row 0."""
@@ -403,8 +409,10 @@ class GlobalPoly(TransferField):
     chunk: int = eqx.field(static=True, default=DEFAULT_CHUNK)
 
     def eval(self, points: Float[Array, "n 3"]) -> Float[Array, "n K"]:
-        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``)."""
-        points = jnp.asarray(points, self.coeffs.dtype)
+        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
+        return _eval_jit(self, jnp.asarray(points, self.coeffs.dtype))
+
+    def _eval(self, points):
         out = _chunked(lambda x: poly_basis((x - self.centre) / self.half, self.degree,
                                             self.basis) @ self.coeffs,
                        points, min(self.chunk, max(points.shape[0], 1)))
@@ -571,7 +579,10 @@ class MLS(TransferField):
                         q, min(self.chunk, max(points.shape[0], 1)))
 
     def eval(self, points: Float[Array, "n 3"]) -> Float[Array, "n K"]:
-        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``)."""
+        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
+        return _eval_jit(self, jnp.asarray(points, self.values.dtype))
+
+    def _eval(self, points):
         v, _ = self._eval_with_cond(points, with_cond=False)
         return v.reshape((v.shape[0],) + self.value_shape)
 
@@ -707,8 +718,10 @@ class LocalPoly(TransferField):
         return jnp.where((wsum > 0)[:, None], blended, bg)
 
     def eval(self, points: Float[Array, "n 3"]) -> Float[Array, "n K"]:
-        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``)."""
-        points = jnp.asarray(points, self.coeffs.dtype)
+        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
+        return _eval_jit(self, jnp.asarray(points, self.coeffs.dtype))
+
+    def _eval(self, points):
         v = _chunked(self._eval_chunk, points, min(self.chunk, max(points.shape[0], 1)))
         return v.reshape((points.shape[0],) + self.value_shape)
 
