@@ -174,12 +174,13 @@ def _axis_tables(u, degree, basis):
     return T
 
 
-def poly_basis(u: Float[Array, "... 3"], degree: int, basis: str = "legendre"
+def poly_basis(u: Float[ArrayLike, "... 3"], degree: int, basis: str = "legendre"
                ) -> Float[Array, "... m"]:
     """Basis values at normalised coordinates ``u`` ``(..., 3)`` (meant for
     ``[-1, 1]^3``): ``(..., m)`` with ``m = num_terms(degree)``, columns in the order
     of `poly_exponents`. ``degree`` and ``basis`` are static."""
     _check_degree(degree)
+    u = jnp.asarray(u)
     _check_basis(basis)
     ex = _exponents(int(degree))
     T = _axis_tables(u, int(degree), basis)
@@ -291,7 +292,7 @@ def _global_fit_jit(points, values, weights, centre, half, ridge, limit, degree,
     return coeffs, cond, ridge_used, rel
 
 
-def gram_solve(A: Float[Array, "m m"], B: Float[Array, "m R"], *, ridge: float = 0.0,
+def gram_solve(A: Float[ArrayLike, "m m"], B: Float[ArrayLike, "m R"], *, ridge: float = 0.0,
                limit: float | None = None) -> tuple[Array, Array, Array]:
     """One equilibrated LU of the Gram ``A`` ``(m, m)`` for all right-hand sides
     ``B`` ``(m, R)``: returns ``(coeffs (m, R), cond (), ridge_used ())``. ``ridge`` is
@@ -408,7 +409,7 @@ class GlobalPoly(TransferField):
     basis: str = eqx.field(static=True, default="legendre")
     chunk: int = eqx.field(static=True, default=DEFAULT_CHUNK)
 
-    def eval(self, points: Float[Array, "n 3"]) -> Float[Array, "n K"]:
+    def eval(self, points: Float[ArrayLike, "n 3"]) -> Float[Array, "n ..."]:
         """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
         return _eval_jit(self, jnp.asarray(points, self.coeffs.dtype))
 
@@ -436,11 +437,14 @@ class GlobalPoly(TransferField):
         return f"global_poly{self.degree}"
 
 
-def fit_polynomial(points: Float[ArrayLike, "n 3"], values: Float[ArrayLike, "n ..."],
+def fit_polynomial(points: ArrayLike, values: ArrayLike,
                    degree: int, *, basis: str = "legendre", ridge: float | None = None,
-                   weights: Float[ArrayLike, " n"] | None = None,
+                   weights: ArrayLike | None = None,
                    normalise: bool = True, chunk: int = DEFAULT_CHUNK) -> GlobalPoly:
     """The paper's global least-squares polynomial fit of every SH coefficient.
+
+    (Array arguments are annotated ``ArrayLike`` and validated here, so bad shapes get
+    the ValueErrors below rather than a type-checker error.)
 
     Args:
         points: ``(n, 3)`` sample positions (world units).
@@ -578,7 +582,7 @@ class MLS(TransferField):
                                              with_cond),
                         q, min(self.chunk, max(points.shape[0], 1)))
 
-    def eval(self, points: Float[Array, "n 3"]) -> Float[Array, "n K"]:
+    def eval(self, points: Float[ArrayLike, "n 3"]) -> Float[Array, "n ..."]:
         """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
         return _eval_jit(self, jnp.asarray(points, self.values.dtype))
 
@@ -607,7 +611,7 @@ class MLS(TransferField):
         return f"mls{self.degree}"
 
 
-def fit_mls(points: Float[ArrayLike, "n 3"], values: Float[ArrayLike, "n ..."], *,
+def fit_mls(points: ArrayLike, values: ArrayLike, *,
             degree: int = 1, neighbors: int = 32, margin: float = 1.2,
             ridge: float = LOCAL_RIDGE, chunk: int = 256) -> MLS:
     """A moving-least-squares field over the samples (nothing is solved until ``eval``).
@@ -717,7 +721,7 @@ class LocalPoly(TransferField):
                         self.background.degree, self.background.basis) @ self.background.coeffs
         return jnp.where((wsum > 0)[:, None], blended, bg)
 
-    def eval(self, points: Float[Array, "n 3"]) -> Float[Array, "n K"]:
+    def eval(self, points: Float[ArrayLike, "n 3"]) -> Float[Array, "n ..."]:
         """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
         return _eval_jit(self, jnp.asarray(points, self.coeffs.dtype))
 
@@ -837,12 +841,12 @@ def _mark_cells(pos, lo, h, dims):
     return mark
 
 
-def fit_local(points: Float[ArrayLike, "n 3"], values: Float[ArrayLike, "n ..."], *,
+def fit_local(points: ArrayLike, values: ArrayLike, *,
               cells: int | tuple[int, int, int] = 12, degree: int = 2,
               overlap: float = 1.0, occupancy: Volume | None = None,
               basis: str = "legendre", ridge: float = LOCAL_RIDGE,
               min_samples: int | None = None,
-              weights: Float[ArrayLike, " n"] | None = None,
+              weights: ArrayLike | None = None,
               chunk: int = 1024) -> LocalPoly:
     """A partition of unity of local polynomial fits: the model that models only what
     a scene needs.
