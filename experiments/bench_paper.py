@@ -1,0 +1,691 @@
+"""The paper's table: dense SH grid (naive and swept) against fitted fields, side by side.
+
+Run:  python experiments/bench_paper.py [--quick] [--scenes paper,wdas]
+Out:  experiments/results/bench_paper.json (atomic) and bench_paper.md (the tables), and
+      a printed copy of the Markdown.
+
+Scenes (each from its config in ``configs/``, built by `shfit.experiment.build_scene`):
+
+- ``paper``: `configs/paper.toml`, the paper's 204x173x321 sphere-primitive cloud;
+- ``wdas``: `configs/wdas_cloud.toml`, the real 1/16 Disney cloud from ``../shared/data``
+  (skipped, with a message in the JSON and the table, when the file is absent).
+
+Methods, all in one run on the same machine, same view, same renderer:
+
+- ``bare_march``: camera rays through the density, no lighting (the render floor);
+- ``reference``: direct quadrature of ``∫ L_env V dω`` at every camera sample (truth);
+- ``exact_sh``: exact SH transfer at every camera sample (the SH truncation floor);
+- ``dense_sweep@R``: the dense SH grid with R nodes along the longest axis, built by
+  the swept optical-depth volume (`dense_grid_sweep`, our best dense build);
+- ``dense_naive@R``: the paper's naive build (`transfer_at` at every node). When the grid
+  has more than ``--naive-max-nodes`` nodes it is timed on a random subset of
+  ``--naive-sample`` nodes and extrapolated to the grid by the number of density lookups
+  (`shfit.visibility.count_lookups`), marked ``extrapolated``; its field and image are
+  then those of the swept grid of the same nodes (same nodes, same quadrature; the two
+  builds agree to discretisation error, checked at full size in ``--quick``);
+- fitted fields ``global`` (the paper's global polynomial, degree 3), ``local``
+  (partition of unity of quadratics) and ``mls`` (moving least squares), each at
+  several sample counts, samples placed on and around the isosurface as in the paper.
+  Precompute = sample placement + exact SH at the samples + the fit.
+
+Timing (`shfit.experiment.timed`): compile time is JAX's own compile events during the
+first call (jax.monitoring) and is reported apart; render times are a second, compiled
+call at the headline size (``--size``, 256x256 in the full run). The reference and
+exact-SH renders shade every sample with hundreds of shadow rays (tens of minutes per
+image at 256x256 on 2 cores), so **image error is measured at ``--error-size``** (same
+camera, fewer pixels): every method is rendered there too and compared with the
+reference (`shfit.metrics.image_metrics`: relative MSE, PSNR, HDR-FLIP).
+``field_rel_rms`` is against exact SH at density-weighted probe points.
+
+Ratios. Each row gets ratios to the config's dense grid (``[dense] resolution``): storage
+(dense / row), precompute (dense naive / row and dense sweep / row) and render
+(dense / row). *At equal image error* is defined two ways, both reported, over the
+grids and fits actually run (no interpolation):
+
+- ``fit_matching_dense``: for each dense grid, the fitted field with the smallest storage
+  whose FLIP <= that grid's FLIP (none: a miss, with the best fitted FLIP given);
+- ``dense_matching_fit``: for each fitted field, the smallest dense grid whose FLIP <=
+  the fitted field's FLIP (none: the fit beats every grid run).
+
+No timed assertions: the script measures and reports; the targets table states each
+ratio and whether it reaches the target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from shfit import metrics, render  # noqa: E402
+from shfit.config import load_config  # noqa: E402
+from shfit.experiment import (  # noqa: E402
+    _fit_model,
+    build_camera,
+    build_light,
+    build_scene,
+    timed,
+)
+from shfit.fields import Exact  # noqa: E402
+from shfit.lighting import project_sh  # noqa: E402
+from shfit.sampling import density_samples, place_samples  # noqa: E402
+from shfit.sh import sphere_rule  # noqa: E402
+from shfit.visibility import (  # noqa: E402
+    count_lookups,
+    default_step,
+    dense_field,
+    grid_points,
+    transfer_at,
+)
+
+RESULTS = ROOT / "experiments" / "results"
+WDAS = ROOT / ".." / "shared" / "data" / "wdas_cloud_sixteenth.vdb"
+
+#: The paper's figures (Bin Zafar et al. 2006): dense 30 MB -> fitted 28 kB, precompute
+#: 47 min -> 55 s, render 4x faster than trilinear lookups in the dense grid.
+PAPER = dict(storage_ratio=30e6 / 28e3, precompute_ratio=47 * 60 / 55, render_ratio=4.0)
+#: The targets of issue 7 (each a measured ratio).
+TARGETS = dict(storage_ratio=1000.0, precompute_vs_naive=50.0, precompute_vs_sweep=10.0,
+               render_vs_dense=4.0, render_vs_bare_max=1.25, flip_vs_exact_max=2.0,
+               relight_vs_mitsuba=100.0)
+
+
+# --------------------------------------------------------------------------------------
+# Shared helpers (bench_speed_error.py imports these)
+
+
+def machine_facts() -> dict:
+    """Machine, software and load facts for the JSON."""
+    model = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    mem = None
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                mem = round(int(line.split()[1]) / 2**20, 1)
+    return dict(platform=platform.platform(), cpu=model, cpus=os.cpu_count(), mem_gib=mem,
+                python=platform.python_version(), jax=jax.__version__,
+                backend=jax.default_backend(), dtype=str(jnp.zeros(()).dtype),
+                loadavg_start=list(os.getloadavg()),
+                started=datetime.datetime.now().isoformat(timespec="seconds"))
+
+
+def write_json(path: Path, obj) -> None:
+    """Atomic JSON write (non-finite floats become null)."""
+    from shfit.experiment import _dumps
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        f.write(_dumps(obj))
+    os.replace(f.name, path)
+
+
+def write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
+        f.write(text)
+    os.replace(f.name, path)
+
+
+def log(*a):
+    print(*a, flush=True)
+
+
+def image_error(img, ref) -> dict:
+    """rel. MSE and PSNR of the raw image; HDR-FLIP of the image clamped at 0 (a fitted
+    field can ring below zero, which FLIP refuses); the negative part is reported."""
+    img = np.asarray(img, np.float32)
+    ref = np.asarray(ref, np.float32)
+    out = metrics.image_metrics(img, ref, with_flip=False)
+    out["flip"] = metrics.flip(np.maximum(img, 0.0), ref)[0]
+    neg = img < 0
+    out["negative_fraction"] = float(neg.mean())
+    out["negative_min"] = float(img.min()) if neg.any() else 0.0
+    return out
+
+
+def fmt_bytes(n) -> str:
+    if n is None:
+        return "-"
+    for unit in ("B", "kB", "MB", "GB"):
+        if abs(n) < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return str(n)
+
+
+def fnum(x, spec=".3g", none="-") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return none
+    return format(x, spec)
+
+
+def ratio(a, b):
+    if a is None or b is None or b == 0:
+        return None
+    return float(a) / float(b)
+
+
+class Scene:
+    """A config's scene, light and cameras, with the run's step settings."""
+
+    def __init__(self, cfg, size: int, error_size: int):
+        self.cfg = cfg
+        scene = build_scene(cfg)
+        self.name = scene.name
+        self.scene = scene
+        self.volume = scene.volume
+        self.env = build_light(cfg)
+        c = build_camera(cfg)
+        self.cam = render.Camera(c.origin, c.target, fov=c.fov, width=size, height=size)
+        self.cam_err = render.Camera(c.origin, c.target, fov=c.fov, width=error_size,
+                                     height=error_size)
+        self.bands = cfg.sh.bands
+        self.light_sh = project_sh(self.env, self.bands)
+        self.vstep = cfg.visibility.step * default_step(self.volume) / 0.5
+        self.rstep = cfg.render.step * default_step(self.volume) / 0.5
+        self.tkw = dict(directions=cfg.visibility.directions, step=self.vstep)
+        self.occ = render.build_occupancy(self.volume)
+        self.rkw = dict(step=self.rstep, occupancy=self.occ)
+
+    def facts(self) -> dict:
+        v = self.volume
+        return dict(name=self.name, shape=list(v.shape),
+                    occupied_fraction=float(v.occupied_fraction()),
+                    sigma_scale=float(v.sigma_scale), bands=self.bands,
+                    directions=self.cfg.visibility.directions,
+                    reference_directions=self.cfg.render.reference_directions,
+                    size=[self.cam.width, self.cam.height],
+                    error_size=[self.cam_err.width, self.cam_err.height])
+
+    def samples(self, count: int, seed: int = 0):
+        sc = self.cfg.sampling
+        kw = {}
+        if sc.strategy == "isosurface":
+            kw = dict(threshold=sc.threshold, inside_fraction=sc.inside_fraction,
+                      outside_fraction=sc.outside_fraction)
+        return place_samples(sc.strategy, self.volume, count, seed=seed, scene=self.scene,
+                             **kw)
+
+    def render_timed(self, field, light_sh=None, env=None):
+        """Render at the headline size: (image, run_s, compile_s)."""
+        l = self.light_sh if light_sh is None else light_sh
+        bg = self.env if env is None else env
+        return timed(lambda: render.render_image(self.volume, field, l, self.cam,
+                                                 background=bg, **self.rkw), repeat=True)
+
+    def error_images(self, field):
+        """`TransferImages` at the error size (relight them for any light)."""
+        return render.transfer_images(self.volume, field, self.cam_err, **self.rkw)
+
+
+def reference_at(sc: Scene, env=None, cam=None):
+    env = sc.env if env is None else env
+    cam = sc.cam_err if cam is None else cam
+    return timed(lambda: render.render_reference(
+        sc.volume, env, cam, directions=sc.cfg.render.reference_directions,
+        shadow_step=sc.vstep, **sc.rkw), repeat=False)
+
+
+def exact_images(sc: Scene, bands: int | None = None, cam=None):
+    bands = sc.bands if bands is None else bands
+    cam = sc.cam_err if cam is None else cam
+    field = Exact(sc.volume, bands, sc.cfg.visibility.directions, sc.vstep)
+    return timed(lambda: render.transfer_images(sc.volume, field, cam, **sc.rkw),
+                 repeat=False)
+
+
+def naive_dense_time(sc: Scene, res, sample: int, seed: int = 5):
+    """Time of the naive build (`transfer_at` at every node) on ``sample`` random nodes,
+    extrapolated to all nodes by the lookup count: ``(seconds, compile_s, detail)``."""
+    v = sc.volume
+    g = np.asarray(grid_points(v, res)).reshape(-1, 3)
+    dirs, _ = sphere_rule(sc.cfg.visibility.directions)
+    sub = g[np.random.default_rng(seed).choice(len(g), min(sample, len(g)), replace=False)]
+    sub = jnp.asarray(sub, v.density.dtype)
+    _, run_s, comp_s = timed(lambda: transfer_at(v, sub, sc.bands, **sc.tkw), repeat=True)
+    l_all = count_lookups(v, g, dirs, step=sc.vstep)
+    l_sub = count_lookups(v, sub, dirs, step=sc.vstep)
+    return run_s * l_all / l_sub, comp_s, dict(
+        timed_nodes=int(sub.shape[0]), nodes=int(len(g)), lookups=int(l_all),
+        timed_lookups=int(l_sub), timed_s=run_s,
+        node_ratio=len(g) / sub.shape[0], lookup_ratio=l_all / l_sub)
+
+
+def grid_res(volume, longest: int) -> tuple[int, int, int]:
+    shape = np.asarray(volume.shape, float)
+    return tuple(max(2, int(round(s * longest / shape.max()))) for s in shape)
+
+
+# --------------------------------------------------------------------------------------
+# One scene
+
+
+def bench_scene(sc: Scene, a) -> dict:
+    v = sc.volume
+    log(f"\n== {sc.name}: shape {v.shape}, occupied {v.occupied_fraction():.3f}, "
+        f"size {a.size}^2, error size {a.error_size}^2")
+    rows: dict[str, dict] = {}
+    err_img: dict[str, np.ndarray] = {}
+
+    probes = density_samples(v, a.probes, seed=1)
+    probe_t = transfer_at(v, probes, sc.bands, **sc.tkw)
+
+    def ferr(field):
+        return float(metrics.field_rel_rms(field.eval(probes), probe_t))
+
+    _, r, c = timed(lambda: render.bare_march(v, sc.cam, **sc.rkw), repeat=True)
+    rows["bare_march"] = dict(kind="floor", render_s=r, compile_s=c, storage_bytes=None,
+                              precompute_s=None)
+    log(f"bare march {r:.3f} s (compile {c:.2f})")
+
+    ref, r, c = reference_at(sc)
+    err_img["reference"] = np.asarray(ref)
+    density_bytes = int(v.density.size * v.density.dtype.itemsize)
+    rows["reference"] = dict(kind="reference", storage_bytes=density_bytes, precompute_s=0.0,
+                             render_s_error_size=r, compile_s=c, field_rel_rms=None)
+    log(f"reference at {a.error_size}^2: {r:.1f} s (compile {c:.1f})")
+
+    ti, r, c = exact_images(sc)
+    err_img["exact_sh"] = np.asarray(render.relight(ti, sc.light_sh, background=sc.env))
+    rows["exact_sh"] = dict(kind="exact_sh", storage_bytes=density_bytes, precompute_s=0.0,
+                            render_s_error_size=r, compile_s=c, field_rel_rms=0.0,
+                            samples_error_size=ti.samples)
+    log(f"exact_sh at {a.error_size}^2: {r:.1f} s (compile {c:.1f})")
+
+    # Dense grids.
+    for R in a.dense:
+        res = grid_res(v, R)
+        field, pre, pre_c = timed(lambda res=res: dense_field(v, res, sc.bands,
+                                                              method="sweep", **sc.tkw),
+                                  repeat=False)
+        img, r, c = sc.render_timed(field)
+        ti = sc.error_images(field)
+        name = f"dense_sweep@{R}"
+        err_img[name] = np.asarray(render.relight(ti, sc.light_sh, background=sc.env))
+        rows[name] = dict(kind="dense", build="sweep", longest=R, resolution=list(res),
+                          storage_bytes=int(field.storage_bytes), precompute_s=pre,
+                          precompute_compile_s=pre_c, render_s=r, compile_s=c,
+                          field_rel_rms=ferr(field), extrapolated=False)
+        log(f"{name} {res}: build {pre:.2f} s (compile {pre_c:.1f}), render {r:.3f} s, "
+            f"field {rows[name]['field_rel_rms']:.4f}")
+        nname = f"dense_naive@{R}"
+        nodes = int(np.prod(res))
+        if nodes <= a.naive_max_nodes:
+            nf, npre, npre_c = timed(lambda res=res: dense_field(v, res, sc.bands,
+                                                                 method="naive", **sc.tkw),
+                                     repeat=False)
+            nimg, nr, nc = sc.render_timed(nf)
+            nti = sc.error_images(nf)
+            err_img[nname] = np.asarray(render.relight(nti, sc.light_sh, background=sc.env))
+            diff = float(metrics.field_rel_rms(nf.eval(probes), field.eval(probes)))
+            rows[nname] = dict(kind="dense", build="naive", longest=R, resolution=list(res),
+                               storage_bytes=int(nf.storage_bytes), precompute_s=npre,
+                               precompute_compile_s=npre_c, render_s=nr, compile_s=nc,
+                               field_rel_rms=ferr(nf), extrapolated=False,
+                               naive_vs_sweep_rel_rms=diff)
+        else:
+            npre, npre_c, detail = naive_dense_time(sc, res, a.naive_sample)
+            err_img[nname] = err_img[name]
+            rows[nname] = dict(kind="dense", build="naive", longest=R, resolution=list(res),
+                               storage_bytes=int(field.storage_bytes), precompute_s=npre,
+                               precompute_compile_s=npre_c, render_s=r, compile_s=c,
+                               field_rel_rms=rows[name]["field_rel_rms"], extrapolated=True,
+                               extrapolation=detail,
+                               note="precompute timed on a node subset, extrapolated by "
+                                    "lookups; field, render and image are the swept grid's")
+        log(f"{nname}: build {npre:.1f} s"
+            + (" (extrapolated)" if rows[nname]["extrapolated"] else ""))
+
+    # Shaded samples at the headline size (to scale a render timed at the error size).
+    samples_T = render.transfer_images(v, field, sc.cam, **sc.rkw).samples
+    rows["bare_march"]["samples"] = samples_T
+
+    # Fitted fields.
+    for n in a.counts:
+        def sample_and_integrate(n=n):
+            pts = sc.samples(n)
+            pts = getattr(pts, "points", pts)  # adaptive placement returns a result
+            return pts, transfer_at(v, pts, sc.bands, **sc.tkw)
+
+        (pts, vals), s_s, s_c = timed(sample_and_integrate, repeat=False)
+        for model in a.models:
+            if model == "mls" and n not in a.mls_counts:
+                continue
+            field, f_s, f_c = timed(
+                lambda m=model, p=pts, t=vals: _fit_model(m, sc.cfg, p, t, v), repeat=False)
+            name = f"{model}@{n}"
+            ti = sc.error_images(field)
+            extra = {}
+            if model in a.slow_models:
+                # Too slow to render twice at the headline size: time the render at the
+                # error size and scale by the shaded samples.
+                _, r, c = timed(lambda f=field: render.relight(
+                    sc.error_images(f), sc.light_sh, background=sc.env), repeat=True)
+                scale = samples_T / max(ti.samples, 1)
+                extra = dict(render_extrapolated=True, render_s_error_size=r,
+                             render_scale=scale)
+                r *= scale
+            else:
+                img, r, c = sc.render_timed(field)
+            err_img[name] = np.asarray(render.relight(ti, sc.light_sh, background=sc.env))
+            cond = getattr(field, "cond", None)
+            rows[name] = dict(kind="fitted", model=model, samples=int(n),
+                              degree={"global": sc.cfg.fit.degree,
+                                      "local": sc.cfg.fit.local_degree,
+                                      "mls": sc.cfg.fit.mls_degree}[model],
+                              storage_bytes=int(field.storage_bytes),
+                              precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
+                              precompute_compile_s=s_c + f_c, render_s=r, compile_s=c,
+                              field_rel_rms=ferr(field),
+                              cond=None if cond is None else float(np.max(np.asarray(cond))),
+                              **extra)
+            log(f"{name}: {fmt_bytes(field.storage_bytes)}, precompute {s_s + f_s:.2f} s, "
+                f"render {r:.3f} s, field {rows[name]['field_rel_rms']:.4f}")
+
+    ref = err_img["reference"]
+    for name, img in err_img.items():
+        if name != "reference":
+            rows[name]["image"] = image_error(img, ref)
+    add_ratios(rows, a.dense_baseline if a.dense_baseline in a.dense else a.dense[-1])
+    eq = equal_error(rows)
+    return dict(scene=sc.facts(), dense_baseline=a.dense_baseline, rows=rows,
+                equal_error=eq, targets=targets(rows, eq))
+
+
+# --------------------------------------------------------------------------------------
+# Ratios, equal error, targets
+
+
+def add_ratios(rows, base_R):
+    d_s, d_n = rows[f"dense_sweep@{base_R}"], rows[f"dense_naive@{base_R}"]
+    bare = rows["bare_march"]["render_s"]
+    for r in rows.values():
+        r["storage_ratio"] = ratio(d_s["storage_bytes"], r.get("storage_bytes"))
+        r["precompute_ratio_naive"] = ratio(d_n["precompute_s"], r.get("precompute_s"))
+        r["precompute_ratio_sweep"] = ratio(d_s["precompute_s"], r.get("precompute_s"))
+        r["render_ratio"] = ratio(d_s.get("render_s"), r.get("render_s"))
+        r["render_vs_bare"] = ratio(r.get("render_s"), bare)
+
+
+def _flip(r):
+    return r.get("image", {}).get("flip")
+
+
+def equal_error(rows) -> dict:
+    fits = {k: r for k, r in rows.items() if r["kind"] == "fitted" and _flip(r) is not None}
+    sweeps = {k: r for k, r in rows.items() if r["kind"] == "dense" and r["build"] == "sweep"}
+    out = dict(definition="FLIP at the error size against the reference; "
+                          "fit_matching_dense: smallest-storage fitted field with FLIP <= "
+                          "the grid's; dense_matching_fit: smallest dense grid with FLIP <= "
+                          "the fit's; over the configurations run, no interpolation",
+               fit_matching_dense=[], dense_matching_fit=[])
+    best_fit = min(fits, key=lambda k: _flip(fits[k])) if fits else None
+    for dk, d in sorted(sweeps.items(), key=lambda kv: kv[1]["longest"]):
+        naive = rows[f"dense_naive@{d['longest']}"]
+        ok = [k for k, f in fits.items() if _flip(f) <= _flip(d)]
+        e = dict(dense=dk, dense_flip=_flip(d), dense_storage_bytes=d["storage_bytes"])
+        if ok:
+            k = min(ok, key=lambda k: (fits[k]["storage_bytes"], fits[k]["precompute_s"]))
+            f = fits[k]
+            kp = min(ok, key=lambda k: fits[k]["precompute_s"])
+            e.update(fit=k, fit_flip=_flip(f), fit_storage_bytes=f["storage_bytes"],
+                     storage_ratio=ratio(d["storage_bytes"], f["storage_bytes"]),
+                     fastest_fit=kp,
+                     precompute_ratio_naive=ratio(naive["precompute_s"],
+                                                  fits[kp]["precompute_s"]),
+                     precompute_ratio_sweep=ratio(d["precompute_s"], fits[kp]["precompute_s"]),
+                     naive_extrapolated=naive["extrapolated"],
+                     render_ratio=ratio(d["render_s"], f["render_s"]))
+        else:
+            e.update(fit=None, best_fit=best_fit,
+                     best_fit_flip=_flip(fits[best_fit]) if best_fit else None)
+        out["fit_matching_dense"].append(e)
+    for fk, f in fits.items():
+        ok = [k for k, d in sweeps.items() if _flip(d) <= _flip(f)]
+        e = dict(fit=fk, fit_flip=_flip(f))
+        if ok:
+            k = min(ok, key=lambda k: sweeps[k]["storage_bytes"])
+            d = sweeps[k]
+            naive = rows[f"dense_naive@{d['longest']}"]
+            e.update(dense=k, dense_flip=_flip(d),
+                     storage_ratio=ratio(d["storage_bytes"], f["storage_bytes"]),
+                     precompute_ratio_naive=ratio(naive["precompute_s"], f["precompute_s"]),
+                     precompute_ratio_sweep=ratio(d["precompute_s"], f["precompute_s"]),
+                     naive_extrapolated=naive["extrapolated"],
+                     render_ratio=ratio(d["render_s"], f["render_s"]))
+        else:
+            e.update(dense=None, note="no dense grid run reaches this FLIP")
+        out["dense_matching_fit"].append(e)
+    return out
+
+
+def targets(rows, eq) -> list[dict]:
+    """Each issue-7 target as a measured ratio (and whether it is reached)."""
+    out = []
+    exact_flip = _flip(rows["exact_sh"])
+    fits = {k: r for k, r in rows.items() if r["kind"] == "fitted"}
+    # Storage / precompute at equal error: the best over the definitions and grids.
+    both = [e for e in eq["fit_matching_dense"] if e.get("fit")] + \
+        [e for e in eq["dense_matching_fit"] if e.get("dense")]
+
+    def best(key):
+        vals = [(e[key], e) for e in both if e.get(key) is not None]
+        return max(vals, key=lambda t: t[0]) if vals else (None, None)
+
+    for key, tkey, what in (
+            ("storage_ratio", "storage_ratio", "storage: dense / fitted at equal FLIP"),
+            ("precompute_ratio_naive", "precompute_vs_naive",
+             "precompute: naive dense / fitted at equal FLIP"),
+            ("precompute_ratio_sweep", "precompute_vs_sweep",
+             "precompute: swept (best) dense / fitted at equal FLIP")):
+        v, e = best(key)
+        out.append(dict(target=what, want=f">= {TARGETS[tkey]:g}x", measured=v,
+                        reached=None if v is None else bool(v >= TARGETS[tkey]),
+                        pair=None if e is None else f"{e.get('fit')} vs {e.get('dense')}"))
+    # Render: fastest fitted vs the baseline dense grid; vs bare march.
+    if fits:
+        k = min(fits, key=lambda k: fits[k]["render_s"])
+        out.append(dict(target="render: dense trilinear / fitted (baseline grid)",
+                        want=f">= {TARGETS['render_vs_dense']:g}x",
+                        measured=fits[k]["render_ratio"], pair=k,
+                        reached=bool(fits[k]["render_ratio"] >= TARGETS["render_vs_dense"])))
+        out.append(dict(target="render: fitted / bare march", pair=k,
+                        want=f"<= {TARGETS['render_vs_bare_max']:g}x",
+                        measured=fits[k]["render_vs_bare"],
+                        reached=bool(fits[k]["render_vs_bare"]
+                                     <= TARGETS["render_vs_bare_max"])))
+        kf = min(fits, key=lambda k: _flip(fits[k]))
+        v = ratio(_flip(fits[kf]), exact_flip)
+        out.append(dict(target="image error: best fitted FLIP / exact-SH FLIP", pair=kf,
+                        want=f"<= {TARGETS['flip_vs_exact_max']:g}x", measured=v,
+                        reached=None if v is None else bool(v <= TARGETS["flip_vs_exact_max"])))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Markdown
+
+
+def scene_markdown(res: dict, a) -> str:
+    s = res["scene"]
+    rows = res["rows"]
+    L = [f"### {s['name']} ({'x'.join(map(str, s['shape']))} voxels, {s['bands']} SH bands)",
+         "",
+         f"Render times at {s['size'][0]}x{s['size'][1]}; image error (FLIP, PSNR) at "
+         f"{s['error_size'][0]}x{s['error_size'][1]} against the reference "
+         f"({s['reference_directions']} directions). Ratios are to the dense grid with "
+         f"{res['dense_baseline']} nodes along the longest axis (x: dense / row; render "
+         "x bare: row / bare march). † naive build timed on a node subset and extrapolated.",
+         "",
+         "| method | storage | precompute s | render s | compile s | field rel RMS | FLIP |"
+         " PSNR dB | storage x | precompute x naive | precompute x sweep | render x |"
+         " render x bare |",
+         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in rows.items():
+        im = r.get("image", {})
+        rs = r.get("render_s")
+        rs_txt = (fnum(rs, ".3f") + ("*" if r.get("render_extrapolated") else "")) \
+            if rs is not None else (
+            f"{fnum(r.get('render_s_error_size'), '.1f')} @{s['error_size'][0]}"
+            if r.get("render_s_error_size") is not None else "-")
+        pre = fnum(r.get("precompute_s"), ".2f") + ("†" if r.get("extrapolated") else "")
+        L.append(
+            f"| {name} | {fmt_bytes(r.get('storage_bytes'))} | {pre} | {rs_txt}"
+            f" | {fnum(r.get('compile_s'), '.1f')} | {fnum(r.get('field_rel_rms'), '.4f')}"
+            f" | {fnum(im.get('flip'), '.4f')} | {fnum(im.get('psnr_db'), '.2f')}"
+            f" | {fnum(r.get('storage_ratio'), '.3g')}"
+            f" | {fnum(r.get('precompute_ratio_naive'), '.3g')}"
+            f" | {fnum(r.get('precompute_ratio_sweep'), '.3g')}"
+            f" | {fnum(r.get('render_ratio'), '.2f')} | {fnum(r.get('render_vs_bare'), '.2f')} |")
+    eq = res["equal_error"]
+    L += ["", "**At equal image error** (" + eq["definition"] + "):", "",
+          "| dense grid | its FLIP | smallest fit with FLIP <= | its FLIP | storage x |"
+          " fastest such fit | precompute x naive | precompute x sweep | render x |",
+          "|---|---:|---|---:|---:|---|---:|---:|---:|"]
+    for e in eq["fit_matching_dense"]:
+        if e.get("fit"):
+            L.append(f"| {e['dense']} | {fnum(e['dense_flip'], '.4f')} | {e['fit']} |"
+                     f" {fnum(e['fit_flip'], '.4f')} | {fnum(e['storage_ratio'], '.3g')} |"
+                     f" {e['fastest_fit']} | {fnum(e['precompute_ratio_naive'], '.3g')}"
+                     f"{'†' if e['naive_extrapolated'] else ''} |"
+                     f" {fnum(e['precompute_ratio_sweep'], '.3g')} |"
+                     f" {fnum(e['render_ratio'], '.2f')} |")
+        else:
+            L.append(f"| {e['dense']} | {fnum(e['dense_flip'], '.4f')} | none (best: "
+                     f"{e['best_fit']}, FLIP {fnum(e['best_fit_flip'], '.4f')}) | - | - | - |"
+                     " - | - | - |")
+    L += ["", "| fitted field | its FLIP | smallest dense grid with FLIP <= | its FLIP |"
+          " storage x | precompute x naive | precompute x sweep | render x |",
+          "|---|---:|---|---:|---:|---:|---:|---:|"]
+    for e in eq["dense_matching_fit"]:
+        if e.get("dense"):
+            L.append(f"| {e['fit']} | {fnum(e['fit_flip'], '.4f')} | {e['dense']} |"
+                     f" {fnum(e['dense_flip'], '.4f')} | {fnum(e['storage_ratio'], '.3g')} |"
+                     f" {fnum(e['precompute_ratio_naive'], '.3g')}"
+                     f"{'†' if e['naive_extrapolated'] else ''} |"
+                     f" {fnum(e['precompute_ratio_sweep'], '.3g')} |"
+                     f" {fnum(e['render_ratio'], '.2f')} |")
+        else:
+            L.append(f"| {e['fit']} | {fnum(e['fit_flip'], '.4f')} | none of the grids run"
+                     " | - | - | - | - | - |")
+    L += ["", "**Targets** (measured in this run):", "",
+          "| target | want | measured | reached | pair |", "|---|---|---:|---|---|"]
+    for t in res["targets"]:
+        L.append(f"| {t['target']} | {t['want']} | {fnum(t['measured'], '.3g')} |"
+                 f" {'yes' if t['reached'] else ('no' if t['reached'] is False else '-')} |"
+                 f" {t.get('pair') or '-'} |")
+    return "\n".join(L)
+
+
+def markdown(result: dict, a) -> str:
+    m = result["machine"]
+    L = ["# The paper's table, measured", "",
+         f"`python experiments/bench_paper.py{' --quick' if a.quick else ''}` on "
+         f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}"
+         f" ({m['backend']}); load average "
+         f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "
+         f"{' / '.join(f'{x:.1f}' for x in result['loadavg_end'])} at the end; "
+         f"{result['wall_s'] / 60:.1f} min.", "",
+         f"Paper (2006): storage {PAPER['storage_ratio']:.0f}x smaller (30 MB -> 28 kB), "
+         f"precompute {PAPER['precompute_ratio']:.0f}x faster (47 min -> 55 s), render "
+         f"{PAPER['render_ratio']:.0f}x faster than trilinear lookups in the dense grid.", ""]
+    for key, res in result["scenes"].items():
+        if "skipped" in res:
+            L += [f"### {key}", "", f"Skipped: {res['skipped']}", ""]
+        else:
+            L += [scene_markdown(res, a), ""]
+    return "\n".join(L)
+
+
+# --------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
+    p.add_argument("--scenes", default="paper,wdas", help="comma list of paper, wdas")
+    p.add_argument("--size", type=int, help="render-timing image size (default 256; 64 quick)")
+    p.add_argument("--error-size", type=int, help="image-error size (default 64; 24 quick)")
+    p.add_argument("--out", type=Path, default=RESULTS / "bench_paper.json")
+    a = p.parse_args(argv)
+    q = a.quick
+    a.size = a.size or (64 if q else 256)
+    a.error_size = a.error_size or (24 if q else 64)
+    a.probes = 500 if q else 2000
+    a.naive_sample = 256 if q else 2048
+    a.naive_max_nodes = 4000 if q else 4000
+    a.models = ["global", "local", "mls"]
+    a.slow_models = () if q else ("mls",)
+    t0 = time.perf_counter()
+    result = dict(machine=machine_facts(), quick=q, size=a.size, error_size=a.error_size,
+                  paper=PAPER, targets=TARGETS, scenes={})
+    for key in a.scenes.split(","):
+        key = key.strip()
+        if key == "paper":
+            over = ["render.reference_directions=128", "visibility.directions=128"] if q else []
+            cfg = load_config(ROOT / "configs" / "paper.toml", over)
+            if q:  # a quarter of the paper's resolution per axis
+                cfg = _with_resolution(cfg, [51, 43, 80])
+            a.dense = [10, 20] if q else [20, 40, 80]
+            a.dense_baseline = cfg.dense.resolution if not q else 20
+            a.counts = [100, 400] if q else [250, 1000, 4000]
+            a.mls_counts = [400] if q else [1000]
+        elif key == "wdas":
+            if not WDAS.is_file():
+                result["scenes"]["wdas"] = dict(skipped=f"{WDAS} absent (../shared/data)")
+                log(f"\n{WDAS} absent: Disney cloud skipped")
+                continue
+            over = ["scene.resolution=48", "render.reference_directions=128",
+                    "visibility.directions=128"] if q else []
+            cfg = load_config(ROOT / "configs" / "wdas_cloud.toml", over)
+            a.dense = [10, 20] if q else [10, 20, 40, 80]
+            a.dense_baseline = 20 if q else cfg.dense.resolution
+            a.counts = [100, 400] if q else [250, 1000, 4000]
+            a.mls_counts = [400] if q else [1000]
+        else:
+            p.error(f"--scenes: unknown scene {key!r}; expected paper or wdas")
+        sc = Scene(cfg, a.size, a.error_size)
+        result["scenes"][key] = bench_scene(sc, a)
+        result["loadavg_end"] = list(os.getloadavg())
+        result["wall_s"] = time.perf_counter() - t0
+        write_json(a.out, result)  # after each scene, so a partial run leaves a record
+    result["loadavg_end"] = list(os.getloadavg())
+    result["wall_s"] = time.perf_counter() - t0
+    write_json(a.out, result)
+    md = markdown(result, a)
+    write_text(a.out.with_suffix(".md"), md + "\n")
+    print("\n" + md)
+    log(f"\nwrote {a.out} and {a.out.with_suffix('.md')} in {result['wall_s'] / 60:.1f} min")
+
+
+def _with_resolution(cfg, res):
+    from shfit.config import config_from_dict, config_to_dict
+
+    d = config_to_dict(cfg)
+    d.pop("ablate", None)
+    d["scene"]["resolution"] = list(res)
+    return config_from_dict(d, source=cfg.source, base_dir=cfg.base_dir)
+
+
+if __name__ == "__main__":
+    main()

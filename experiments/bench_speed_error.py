@@ -1,0 +1,622 @@
+"""Speed against error: sweeps, the render floor, visibility throughput, relighting.
+
+Run:  python experiments/bench_speed_error.py [--quick]
+Out:  experiments/results/bench_speed_error.json (atomic), bench_speed_error.md, and
+      bench_speed_error_{render,precompute,storage}.png (image error against render time,
+      precompute time and storage, one panel per light, Pareto front marked).
+
+Scene: the procedural sphere cloud of `configs/default.toml` (64^3; 32^3 with
+``--quick``), built by `shfit.experiment.build_scene`. Lights (all lat-long skies):
+
+- ``soft_sky``: the config's sky with no sun (low frequency: what 4 SH bands hold);
+- ``sun12``: the config's sky and its 12-degree sun lobe (power 4);
+- ``sharp_sun``: the same sky with a 3-degree sun of power 30 (high frequency: a few SH
+  bands cannot hold it; this is where the approximation is expected to lose).
+
+Every field is rendered once into per-pixel transfer images at the error size
+(`shfit.render.transfer_images`, which do not depend on the light) and relit under each
+light (`relight`); each light's image is compared with its own reference (direct
+quadrature, `render_reference`): relative MSE, PSNR, HDR-FLIP. Render times are of
+`render_image` at ``--size`` (a second, compiled call; compile time apart, from
+jax.monitoring via `shfit.experiment.timed`).
+
+Sweeps (SH bands 4 unless stated):
+
+- model x sample count: global cubic (the paper's), local (partition of unity of
+  quadratics), MLS (linear, 32 neighbours);
+- polynomial degree: global 1..6 and local 1..3 at a fixed sample count;
+- SH bands 2, 3, 4, 6: exact SH, the dense grid and the global/local fits;
+- dense SH grids (swept build) at several resolutions: the baseline points.
+
+Then, in the same run:
+
+- **render floor**: fitted-field render, dense-trilinear render and the bare density
+  march of the same 256x256 view; ratios to the bare march;
+- **visibility throughput**: `transfer_at` and the swept dense build in density lookups
+  per second, against this machine's random-gather rate measured by the plain gather
+  loop of `experiments/bench_visibility.py` (`gather_limit`) in the same run on an
+  array of the same size. A trilinear lookup is 8 gathers, so ``8 x lookups/s /
+  gathers/s`` is the fraction of the random-gather bound (it can exceed 1: the march's
+  gathers are coherent and hit cache);
+- **relighting**: `transfer_images` once, then `relight` under a new environment
+  (soft_sky -> sun12), against a fresh `render_image` of the same view and, when
+  `mitsuba` imports and `shfit.mitsuba.render_mitsuba` works, against Mitsuba 3
+  rendering the new environment from scratch with the fewest samples per pixel (of a
+  sweep) that reach the relit image's FLIP. FLIP is measured at the error size (each
+  against the reference of the new light); times at ``--size``.
+
+No timed assertions: everything is measured and reported, misses included.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from bench_paper import (  # noqa: E402
+    TARGETS,
+    Scene,
+    exact_images,
+    fmt_bytes,
+    fnum,
+    image_error,
+    log,
+    machine_facts,
+    ratio,
+    reference_at,
+    write_json,
+    write_text,
+)
+
+from shfit import lighting, metrics, render  # noqa: E402
+from shfit.config import config_from_dict, config_to_dict, load_config  # noqa: E402
+from shfit.experiment import _fit_model, timed  # noqa: E402
+from shfit.sampling import density_samples  # noqa: E402
+from shfit.visibility import dense_field, transfer_at  # noqa: E402
+
+RESULTS = ROOT / "experiments" / "results"
+#: The relighting pair: transfer images rendered once, relit from the first to the second.
+RELIGHT_FROM, RELIGHT_TO = "soft_sky", "sun12"
+
+
+def with_overrides(cfg, **sections):
+    d = config_to_dict(cfg)
+    d.pop("ablate", None)
+    for sec, kv in sections.items():
+        d[sec].update(kv)
+    return config_from_dict(d, source=cfg.source, base_dir=cfg.base_dir)
+
+
+def lights(cfg) -> dict:
+    lc = cfg.light
+    base = dict(zenith=lc.zenith, horizon=lc.horizon, ground=lc.ground,
+                height=lc.map_height, width=2 * lc.map_height)
+    return {
+        "soft_sky": lighting.sky(base["zenith"], base["horizon"], base["ground"],
+                                 height=base["height"], width=base["width"]),
+        "sun12": lighting.sky(base["zenith"], base["horizon"], base["ground"],
+                              height=base["height"], width=base["width"], sun_dir=lc.sun_dir,
+                              sun_size_deg=12.0, sun_strength=4.0),
+        "sharp_sun": lighting.sky(base["zenith"], base["horizon"], base["ground"],
+                                  height=base["height"], width=base["width"],
+                                  sun_dir=lc.sun_dir, sun_size_deg=3.0, sun_strength=30.0),
+    }
+
+
+class Bench:
+    def __init__(self, sc: Scene, envs: dict, a):
+        self.sc, self.envs, self.a = sc, envs, a
+        v = sc.volume
+        self.refs = {}
+        self.ref_s = {}
+        for name, env in envs.items():
+            img, r, c = reference_at(sc, env=env)
+            self.refs[name] = np.asarray(img)
+            self.ref_s[name] = dict(render_s_error_size=r, compile_s=c)
+            log(f"reference {name} at {a.error_size}^2: {r:.1f} s (compile {c:.1f})")
+        self.probes = density_samples(v, a.probes, seed=1)
+        self.probe_t = {}
+        self.samples = {}
+        self.rows: list[dict] = []
+
+    def probe_values(self, bands):
+        if bands not in self.probe_t:
+            self.probe_t[bands] = transfer_at(self.sc.volume, self.probes, bands,
+                                              **self.sc.tkw)
+        return self.probe_t[bands]
+
+    def errors(self, ti, bands):
+        """Image error of transfer images ``ti`` under every light."""
+        out = {}
+        for name, env in self.envs.items():
+            img = render.relight(ti, lighting.project_sh(env, bands), background=env)
+            out[name] = image_error(img, self.refs[name])
+        return out
+
+    def measure(self, field, bands, **info):
+        sc = self.sc
+        l = lighting.project_sh(self.envs["sun12"], bands)
+        _, r, c = timed(lambda: render.render_image(sc.volume, field, l, sc.cam,
+                                                    background=self.envs["sun12"], **sc.rkw),
+                        repeat=True)
+        ti = sc.error_images(field)
+        fe = float(metrics.field_rel_rms(field.eval(self.probes), self.probe_values(bands)))
+        row = dict(**info, bands=bands, storage_bytes=int(field.storage_bytes),
+                   render_s=r, compile_s=c, field_rel_rms=fe, image=self.errors(ti, bands))
+        self.rows.append(row)
+        log(f"{row['label']:<28} {fmt_bytes(row['storage_bytes']):>9} pre "
+            f"{fnum(row.get('precompute_s'), '.2f'):>6} s render {r:.3f} s field {fe:.4f} "
+            + " ".join(f"{k} {e['flip']:.4f}" for k, e in row["image"].items()))
+        return row
+
+    def sample_set(self, count, bands):
+        key = (count, bands)
+        if key not in self.samples:
+            sc = self.sc
+
+            def run():
+                pts = sc.samples(count)
+                pts = getattr(pts, "points", pts)
+                return pts, transfer_at(sc.volume, pts, bands, **sc.tkw)
+
+            (pts, vals), s, c = timed(run, repeat=False)
+            self.samples[key] = (pts, vals, s, c)
+        return self.samples[key]
+
+    def fitted(self, model, count, bands=4, degree=None, sweep=""):
+        sc = self.sc
+        fitc = {}
+        if degree is not None:
+            fitc = {{"global": "degree", "local": "local_degree",
+                     "mls": "mls_degree"}[model]: degree}
+        cfg = with_overrides(sc.cfg, fit=fitc) if fitc else sc.cfg
+        pts, vals, s_s, s_c = self.sample_set(count, bands)
+        field, f_s, f_c = timed(lambda: _fit_model(model, cfg, pts, vals, sc.volume),
+                                repeat=False)
+        deg = {"global": cfg.fit.degree, "local": cfg.fit.local_degree,
+               "mls": cfg.fit.mls_degree}[model]
+        return self.measure(field, bands, label=f"{model} d{deg} n{count} L{bands}",
+                            kind="fitted", model=model, samples=count, degree=deg,
+                            sweep=sweep, precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
+                            precompute_compile_s=s_c + f_c), field
+
+    def dense(self, R, bands=4, sweep="dense"):
+        sc = self.sc
+        field, pre, pre_c = timed(lambda: dense_field(sc.volume, R, bands, method="sweep",
+                                                      **sc.tkw), repeat=False)
+        return self.measure(field, bands, label=f"dense {R}^3 L{bands}", kind="dense",
+                            model="dense", resolution=R, sweep=sweep, precompute_s=pre,
+                            precompute_compile_s=pre_c), field
+
+    def exact(self, bands):
+        ti, r, c = exact_images(self.sc, bands)
+        row = dict(label=f"exact_sh L{bands}", kind="exact_sh", model="exact_sh",
+                   bands=bands, sweep="bands", storage_bytes=None, precompute_s=0.0,
+                   render_s=None, render_s_error_size=r, compile_s=c, field_rel_rms=0.0,
+                   image=self.errors(ti, bands))
+        self.rows.append(row)
+        log(f"{row['label']:<28} render at {self.a.error_size}^2 {r:.1f} s "
+            + " ".join(f"{k} {e['flip']:.4f}" for k, e in row["image"].items()))
+        return row
+
+
+# --------------------------------------------------------------------------------------
+# Render floor, visibility throughput, relighting
+
+
+def render_floor(sc: Scene, fields: dict, env, size: int) -> dict:
+    cam = render.Camera(sc.cam.origin, sc.cam.target, fov=sc.cam.fov, width=size, height=size)
+    out = {}
+    _, r, c = timed(lambda: render.bare_march(sc.volume, cam, **sc.rkw), repeat=True)
+    out["bare_march"] = dict(render_s=r, compile_s=c)
+    for name, (field, bands) in fields.items():
+        l = lighting.project_sh(env, bands)
+        _, r, c = timed(lambda f=field, l=l: render.render_image(
+            sc.volume, f, l, cam, background=env, **sc.rkw), repeat=True)
+        out[name] = dict(render_s=r, compile_s=c, storage_bytes=int(field.storage_bytes))
+    bare = out["bare_march"]["render_s"]
+    dense = next((v["render_s"] for k, v in out.items() if k.startswith("dense")), None)
+    for v in out.values():
+        v["x_bare"] = ratio(v["render_s"], bare)
+        v["dense_over_this"] = ratio(dense, v["render_s"])
+    log(f"render floor at {size}^2: " + ", ".join(f"{k} {v['render_s']:.3f} s "
+                                             f"(x{v['x_bare']:.2f} bare)" for k, v in out.items()))
+    return dict(size=size, rows=out)
+
+
+def visibility_throughput(sc: Scene, quick: bool) -> dict:
+    import bench_visibility as bv
+
+    v = sc.volume
+    n_pad = int(np.prod(np.asarray(v.shape) + 1))
+    reps = 2
+    g = bv.gather_limit(n_pad, reps)
+    t = bv.bench_transfer(v, 256 if quick else 2048, "float32", reps)
+    R = 8 if quick else 32
+    d = bv.bench_dense(v, (R, R, R), "sweep", "float32", reps)
+    rows = []
+    for r in (t, d):
+        rows.append(dict(method=r["method"], lookups=r["lookups"], run_s=r["run_s"],
+                         compile_s=r["compile_s"], Mlookups_per_s=r["Mlookups_per_s"],
+                         lookups_per_gather=r["Mlookups_per_s"] / g,
+                         gather_bound_fraction=8 * r["Mlookups_per_s"] / g,
+                         **({"march_equiv_Mps": r["march_equiv_Mps"]}
+                            if "march_equiv_Mps" in r else {})))
+    log(f"gather limit {g:.0f} M gathers/s; " + ", ".join(
+        f"{r['method']} {r['Mlookups_per_s']:.1f} M lookups/s "
+        f"({r['gather_bound_fraction']:.2f} of 8-gather bound)" for r in rows))
+    return dict(shape=list(v.shape), gather_elems=n_pad, Mgathers_per_s=g, rows=rows,
+                note="gather_bound_fraction = 8 x lookups/s / random gathers/s "
+                     "(a trilinear lookup is 8 gathers)")
+
+
+def relighting(sc: Scene, field, bands, envs, refs, a) -> dict:
+    env_a, env_b = envs[RELIGHT_FROM], envs[RELIGHT_TO]
+    lb = lighting.project_sh(env_b, bands)
+    cam = render.Camera(sc.cam.origin, sc.cam.target, fov=sc.cam.fov, width=a.relight_size,
+                        height=a.relight_size)
+    ti, ti_s, ti_c = timed(lambda: render.transfer_images(sc.volume, field, cam, **sc.rkw),
+                           repeat=True)
+    best = math.inf
+    render.relight(ti, lb, background=env_b).block_until_ready()
+    for _ in range(5):
+        t0 = time.perf_counter()
+        render.relight(ti, lb, background=env_b).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    _, fresh_s, fresh_c = timed(lambda: render.render_image(
+        sc.volume, field, lb, cam, background=env_b, **sc.rkw), repeat=True)
+    ti_e = sc.error_images(field)
+    relit_err = image_error(render.relight(ti_e, lb, background=env_b), refs[RELIGHT_TO])
+    out = dict(size=cam.width, error_size=sc.cam_err.width, pair=[RELIGHT_FROM, RELIGHT_TO],
+               field=getattr(field, "name", type(field).__name__), bands=bands,
+               transfer_images_s=ti_s, transfer_images_compile_s=ti_c, relight_s=best,
+               fresh_render_s=fresh_s, fresh_compile_s=fresh_c,
+               fresh_over_relight=ratio(fresh_s, best), relit_image=relit_err)
+    log(f"relight {best * 1e3:.2f} ms vs fresh render {fresh_s:.3f} s "
+        f"(x{out['fresh_over_relight']:.0f}); relit FLIP {relit_err['flip']:.4f}")
+    del env_a
+    out["mitsuba"] = mitsuba_compare(sc, cam, env_b, refs[RELIGHT_TO], relit_err["flip"],
+                                     best, fresh_s, a)
+    return out
+
+
+def mitsuba_compare(sc, cam, env, ref_err, flip_target, relight_s, fresh_s, a) -> dict:
+    try:
+        import mitsuba  # noqa: F401
+    except ImportError as e:
+        return dict(available=False, reason=f"mitsuba does not import: {e}")
+    try:
+        from shfit import mitsuba as sm
+    except ImportError as e:
+        return dict(available=False, reason=f"shfit.mitsuba does not import: {e}")
+    if not hasattr(sm, "render_mitsuba"):
+        return dict(available=False, reason="shfit.mitsuba has no render_mitsuba")
+    variant = "llvm_ad_rgb" if sm.have_variant("llvm_ad_rgb") else "scalar_rgb"
+    try:
+        t0 = time.perf_counter()
+        scene_e = sm.load_scene(sc.volume, env, sc.cam_err, variant=variant)
+        load_s = time.perf_counter() - t0
+        sm.render_mitsuba(sc.volume, env, sc.cam_err, spp=1, seed=999, variant=variant,
+                          scene=scene_e)  # warm-up: kernel compilation not counted
+        sweep = []
+        match = None
+        for i, spp in enumerate(a.spps):
+            t0 = time.perf_counter()
+            img = sm.render_mitsuba(sc.volume, env, sc.cam_err, spp=spp, seed=i,
+                                    variant=variant, scene=scene_e)
+            s = time.perf_counter() - t0
+            e = image_error(img, ref_err)
+            sweep.append(dict(spp=spp, render_s_error_size=s, image=e))
+            log(f"  mitsuba {spp:4d} spp at {sc.cam_err.width}^2: {s:.2f} s FLIP "
+                f"{e['flip']:.4f}")
+            if e["flip"] <= flip_target:
+                match = spp
+                break
+        out = dict(available=True, variant=variant, load_s_error_size=load_s, sweep=sweep,
+                   flip_target=flip_target, matching_spp=match)
+        spp = match if match is not None else a.spps[-1]
+        t0 = time.perf_counter()
+        scene_t = sm.load_scene(sc.volume, env, cam, variant=variant)
+        load_t = time.perf_counter() - t0
+        sm.render_mitsuba(sc.volume, env, cam, spp=1, seed=998, variant=variant,
+                          scene=scene_t)
+        t0 = time.perf_counter()
+        sm.render_mitsuba(sc.volume, env, cam, spp=spp, seed=77, variant=variant,
+                          scene=scene_t)
+        ms = time.perf_counter() - t0
+        out.update(render_s=ms, render_spp=spp, size=cam.width, load_s=load_t,
+                   reached_flip=match is not None,
+                   mitsuba_over_relight=ratio(ms, relight_s),
+                   mitsuba_over_fresh=ratio(ms, fresh_s))
+        log(f"mitsuba {spp} spp at {cam.width}^2: {ms:.2f} s; x{ms / relight_s:.0f} "
+            f"relight, x{ms / fresh_s:.2f} fresh render"
+            + ("" if match is not None else " (did not reach the FLIP)"))
+        return out
+    except Exception as e:  # noqa: BLE001 - report and carry on
+        return dict(available=False, reason=f"{type(e).__name__}: {e}")
+
+
+# --------------------------------------------------------------------------------------
+# Plots and Markdown
+
+
+def plots(rows, out_prefix: Path, light_names):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from shfit.plots import pareto_front
+
+    colors = dict(global_="tab:blue", local="tab:green", mls="tab:purple", dense="tab:red",
+                  exact_sh="k")
+    paths = []
+    for xkey, xlabel in (("render_s", "render time s (after compile)"),
+                         ("precompute_s", "precompute time s"),
+                         ("storage_bytes", "storage bytes")):
+        fig, axes = plt.subplots(1, len(light_names), figsize=(5 * len(light_names), 4),
+                                 squeeze=False)
+        for ax, ln in zip(axes[0], light_names, strict=True):
+            pts = [(r[xkey], r["image"][ln]["flip"], r) for r in rows
+                   if r.get(xkey) not in (None, 0) and r["kind"] in ("fitted", "dense")
+                   and r["bands"] == 4]
+            for model in ("global", "local", "mls", "dense"):
+                sel = [(x, y) for x, y, r in pts if r["model"] == model]
+                if sel:
+                    x, y = zip(*sel, strict=True)
+                    ax.scatter(x, y, s=18, label=model, alpha=0.8,
+                               color=colors["global_" if model == "global" else model])
+            if pts:
+                xs, ys = np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
+                f = pareto_front(xs, ys)
+                ax.step(xs[f], ys[f], where="post", color="orange", lw=1.5,
+                        label="Pareto front (all fields)")
+            ex = [r for r in rows if r["kind"] == "exact_sh" and r["bands"] == 4]
+            if ex:
+                ax.axhline(ex[0]["image"][ln]["flip"], color="k", ls="--", lw=1,
+                           label="exact SH (4 bands)")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel("FLIP vs reference")
+            ax.set_title(f"{ln} (4 SH bands)")
+            ax.grid(True, which="both", alpha=0.3)
+        axes[0][0].legend(fontsize=7)
+        fig.tight_layout()
+        path = Path(f"{out_prefix}_{xkey.split('_')[0]}.png")
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path.name)
+    return paths
+
+
+def where_it_loses(rows, light_names) -> list[str]:
+    """Plain statements from the measured rows."""
+    out = []
+    ex = {r["bands"]: r for r in rows if r["kind"] == "exact_sh"}
+    if 4 in ex and "soft_sky" in light_names and "sharp_sun" in light_names:
+        soft, sharp = ex[4]["image"]["soft_sky"]["flip"], ex[4]["image"]["sharp_sun"]["flip"]
+        out.append(f"SH truncation: exact SH at 4 bands has FLIP {soft:.4f} under the soft "
+                   f"sky but {sharp:.4f} under the sharp 3-degree sun ({sharp / soft:.1f}x): "
+                   "the floor no spatial fit can go under; by band count under the sharp "
+                   "sun: " + ", ".join(f"{b} bands {ex[b]['image']['sharp_sun']['flip']:.4f}"
+                                      for b in sorted(ex)))
+    ex = {r["bands"]: r for r in rows if r["kind"] == "exact_sh"}
+    dense = [r for r in rows if r["kind"] == "dense" and r["bands"] == 4]
+    fits = [r for r in rows if r["kind"] == "fitted" and r["bands"] == 4]
+    for ln in light_names:
+        if 4 in ex:
+            e4 = ex[4]["image"][ln]["flip"]
+            bestfit = min(fits, key=lambda r: r["image"][ln]["flip"]) if fits else None
+            bestd = min(dense, key=lambda r: r["image"][ln]["flip"]) if dense else None
+            s = f"{ln}: exact SH (4 bands) FLIP {e4:.4f}"
+            if bestfit:
+                s += (f"; best fit {bestfit['label']} FLIP "
+                      f"{bestfit['image'][ln]['flip']:.4f} "
+                      f"({bestfit['image'][ln]['flip'] / e4:.2f}x exact)")
+            if bestd:
+                s += (f"; best dense {bestd['label']} FLIP {bestd['image'][ln]['flip']:.4f} "
+                      f"({bestd['image'][ln]['flip'] / e4:.2f}x exact)")
+            top = max(ex)
+            s += (f"; exact SH with {top} bands FLIP {ex[top]['image'][ln]['flip']:.4f}")
+            out.append(s)
+    return out
+
+
+def markdown(res, a) -> str:
+    m = res["machine"]
+    names = res["lights"]
+    L = ["# Speed against error", "",
+         f"`python experiments/bench_speed_error.py{' --quick' if a.quick else ''}` on "
+         f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}; load average "
+         f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "
+         f"{' / '.join(f'{x:.1f}' for x in res['loadavg_end'])} at the end; "
+         f"{res['wall_s'] / 60:.1f} min. Scene {res['scene']['name']} "
+         f"{'x'.join(map(str, res['scene']['shape']))}; render times at {a.size}^2, FLIP at "
+         f"{a.error_size}^2 against each light's reference.", "",
+         "## Sweeps", "",
+         "| field | storage | precompute s | render s | field rel RMS | "
+         + " | ".join(f"FLIP {n}" for n in names) + " |",
+         "|---|---:|---:|---:|---:|" + "---:|" * len(names)]
+    for r in res["rows"]:
+        rs = fnum(r.get("render_s"), ".3f") if r.get("render_s") is not None else \
+            f"{fnum(r.get('render_s_error_size'), '.1f')} @{a.error_size}"
+        L.append(f"| {r['label']} | {fmt_bytes(r.get('storage_bytes'))} |"
+                 f" {fnum(r.get('precompute_s'), '.2f')} | {rs} |"
+                 f" {fnum(r.get('field_rel_rms'), '.4f')} | "
+                 + " | ".join(fnum(r["image"][n]["flip"], ".4f") for n in names) + " |")
+    L += ["", "Where it loses and where it wins (measured):", ""]
+    L += [f"- {s}" for s in res["statements"]]
+    fl = res["render_floor"]["rows"]
+    L += ["", f"## Render against its floor ({res['render_floor']['size']}^2, same view)", "",
+          "| method | render s | compile s | x bare march | dense / this |",
+          "|---|---:|---:|---:|---:|"]
+    for k, v in fl.items():
+        L.append(f"| {k} | {v['render_s']:.3f} | {fnum(v['compile_s'], '.2f')} |"
+                 f" {fnum(v['x_bare'], '.2f')} | {fnum(v['dense_over_this'], '.2f')} |")
+    vt = res["visibility"]
+    L += ["", f"## Visibility throughput (volume {'x'.join(map(str, vt['shape']))})", "",
+          f"Random-gather limit of this machine (plain gather loop, same run): "
+          f"{vt['Mgathers_per_s']:.0f} M gathers/s.", "",
+          "| method | M lookups/s | lookups per gather | fraction of 8-gather bound |",
+          "|---|---:|---:|---:|"]
+    for r in vt["rows"]:
+        L.append(f"| {r['method']} | {r['Mlookups_per_s']:.1f} |"
+                 f" {r['lookups_per_gather']:.3f} | {r['gather_bound_fraction']:.2f} |")
+    rl = res["relighting"]
+    L += ["", f"## Relighting ({rl['pair'][0]} -> {rl['pair'][1]}, {rl['size']}^2, field "
+          f"{rl['field']})", "",
+          f"- transfer images once: {rl['transfer_images_s']:.3f} s; relight: "
+          f"{rl['relight_s'] * 1e3:.2f} ms; fresh render: {rl['fresh_render_s']:.3f} s "
+          f"(x{rl['fresh_over_relight']:.0f}); relit FLIP {rl['relit_image']['flip']:.4f} "
+          f"(at {rl['error_size']}^2)."]
+    mt = rl["mitsuba"]
+    if mt.get("available"):
+        L.append(f"- Mitsuba 3 ({mt['variant']}), {mt['render_spp']} spp at {mt['size']}^2: "
+                 f"{mt['render_s']:.3f} s"
+                 + (f", the fewest spp of the sweep reaching FLIP <= {mt['flip_target']:.4f}"
+                    if mt["reached_flip"] else
+                    f"; did NOT reach FLIP {mt['flip_target']:.4f} within the sweep")
+                 + f": x{mt['mitsuba_over_relight']:.0f} the relight time, "
+                   f"x{mt['mitsuba_over_fresh']:.2f} our fresh render.")
+        L.append("  - sweep at the error size: " + ", ".join(
+            f"{s['spp']} spp FLIP {s['image']['flip']:.4f}" for s in mt["sweep"]))
+    else:
+        L.append(f"- Mitsuba: not compared ({mt.get('reason')}).")
+    L += ["", "## Targets (measured in this run)", "",
+          "| target | want | measured | reached |", "|---|---|---:|---|"]
+    for t in res["targets"]:
+        L.append(f"| {t['target']} | {t['want']} | {fnum(t['measured'], '.3g')} |"
+                 f" {'yes' if t['reached'] else ('no' if t['reached'] is False else '-')} |")
+    L += ["", "Plots: " + ", ".join(f"`{p}`" for p in res["plots"])]
+    return "\n".join(L)
+
+
+def targets(res) -> list[dict]:
+    out = []
+    fl = res["render_floor"]["rows"]
+    fits = {k: v for k, v in fl.items() if k not in ("bare_march",) and
+            not k.startswith("dense")}
+    dense = next((v for k, v in fl.items() if k.startswith("dense")), None)
+    if fits and dense:
+        k = min(fits, key=lambda k: fits[k]["render_s"])
+        v = ratio(dense["render_s"], fits[k]["render_s"])
+        out.append(dict(target=f"render: dense trilinear / fitted ({k})",
+                        want=f">= {TARGETS['render_vs_dense']:g}x", measured=v,
+                        reached=bool(v >= TARGETS["render_vs_dense"])))
+        v = fits[k]["x_bare"]
+        out.append(dict(target=f"render: fitted ({k}) / bare march",
+                        want=f"<= {TARGETS['render_vs_bare_max']:g}x", measured=v,
+                        reached=bool(v <= TARGETS["render_vs_bare_max"])))
+    ex = next((r for r in res["rows"] if r["kind"] == "exact_sh" and r["bands"] == 4), None)
+    fit4 = [r for r in res["rows"] if r["kind"] == "fitted" and r["bands"] == 4]
+    if ex and fit4:
+        for ln in res["lights"]:
+            b = min(fit4, key=lambda r: r["image"][ln]["flip"])
+            v = ratio(b["image"][ln]["flip"], ex["image"][ln]["flip"])
+            out.append(dict(target=f"image error {ln}: best fit ({b['label']}) FLIP / "
+                                   "exact-SH FLIP",
+                            want=f"<= {TARGETS['flip_vs_exact_max']:g}x", measured=v,
+                            reached=bool(v <= TARGETS["flip_vs_exact_max"])))
+    mt = res["relighting"]["mitsuba"]
+    if mt.get("available"):
+        v = mt["mitsuba_over_relight"]
+        out.append(dict(target="relight: Mitsuba at equal FLIP / relight",
+                        want=f">= {TARGETS['relight_vs_mitsuba']:g}x", measured=v,
+                        reached=bool(v >= TARGETS["relight_vs_mitsuba"] and
+                                     mt["reached_flip"])))
+        v = mt["mitsuba_over_fresh"]
+        out.append(dict(target="new view: Mitsuba at equal FLIP / fresh render",
+                        want="> 1x", measured=v, reached=bool(v > 1 and mt["reached_flip"])))
+    else:
+        out.append(dict(target="relight vs Mitsuba", want=">= 100x", measured=None,
+                        reached=None))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
+    p.add_argument("--size", type=int, help="render-timing size (default 128; 48 quick)")
+    p.add_argument("--error-size", type=int, help="image-error size (default 64; 24 quick)")
+    p.add_argument("--out", type=Path, default=RESULTS / "bench_speed_error.json")
+    a = p.parse_args(argv)
+    q = a.quick
+    a.size = a.size or (48 if q else 128)
+    a.error_size = a.error_size or (24 if q else 64)
+    a.probes = 500 if q else 2000
+    a.relight_size = 64 if q else 256
+    a.spps = [1, 2, 4, 8, 16, 32] if q else [1, 2, 4, 8, 16, 32, 64, 128, 256]
+    t0 = time.perf_counter()
+    over = ["scene.resolution=32", "render.reference_directions=128",
+            "visibility.directions=128"] if q else []
+    cfg = load_config(ROOT / "configs" / "default.toml", over)
+    sc = Scene(cfg, a.size, a.error_size)
+    envs = lights(cfg)
+    log(f"== {sc.name} {sc.volume.shape}; render {a.size}^2, error {a.error_size}^2")
+    res = dict(machine=machine_facts(), quick=q, size=a.size, error_size=a.error_size,
+               scene=sc.facts(), lights=list(envs), targets_wanted=TARGETS)
+    b = Bench(sc, envs, a)
+    res["references"] = b.ref_s
+
+    counts = [100, 400] if q else [125, 250, 500, 1000, 2000, 4000]
+    mls_counts = [400] if q else [250, 1000, 4000]
+    nfix = 400 if q else 2000
+    keep = {}
+    for n in counts:
+        for model in ("global", "local", "mls"):
+            if model == "mls" and n not in mls_counts:
+                continue
+            _, f = b.fitted(model, n, sweep="samples")
+            if n == nfix and model in ("global", "local"):
+                keep[f"{model}@{n}"] = (f, 4)
+    for d in ([1, 2, 4] if q else [1, 2, 4, 5, 6]):
+        b.fitted("global", nfix, degree=d, sweep="degree")
+    for d in ([1] if q else [1, 3]):
+        b.fitted("local", nfix, degree=d, sweep="degree")
+    dres = [8, 16] if q else [8, 12, 16, 24, 32, 48]
+    for R in dres:
+        _, f = b.dense(R)
+        if R == (16 if q else 32):
+            keep[f"dense@{R}"] = (f, 4)
+    for L in ([2, 4] if q else [2, 3, 4, 6]):
+        b.exact(L)
+        if L != 4:
+            b.dense(16 if q else 32, bands=L, sweep="bands")
+            b.fitted("global", nfix, bands=L, sweep="bands")
+            b.fitted("local", nfix, bands=L, sweep="bands")
+    res["rows"] = b.rows
+    res["statements"] = where_it_loses(b.rows, list(envs))
+    write_json(a.out, res)
+
+    res["render_floor"] = render_floor(sc, dict(sorted(keep.items())), envs["sun12"],
+                                       a.relight_size)
+    res["visibility"] = visibility_throughput(sc, q)
+    gl = keep.get(f"local@{nfix}") or keep.get(f"global@{nfix}")
+    res["relighting"] = relighting(sc, gl[0], gl[1], envs, b.refs, a)
+    res["plots"] = plots(b.rows, a.out.with_suffix(""), list(envs))
+    res["targets"] = targets(res)
+    res["loadavg_end"] = list(os.getloadavg())
+    res["wall_s"] = time.perf_counter() - t0
+    write_json(a.out, res)
+    md = markdown(res, a)
+    write_text(a.out.with_suffix(".md"), md + "\n")
+    print("\n" + md)
+    log(f"\nwrote {a.out}, {a.out.with_suffix('.md')} and plots in {res['wall_s'] / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()
