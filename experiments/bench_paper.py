@@ -217,14 +217,14 @@ class Scene:
                     size=[self.cam.width, self.cam.height],
                     error_size=[self.cam_err.width, self.cam_err.height])
 
-    def samples(self, count: int, seed: int = 0):
+    def samples(self, count: int, seed: int = 0, strategy: str | None = None):
         sc = self.cfg.sampling
+        strategy = strategy or sc.strategy
         kw = {}
-        if sc.strategy == "isosurface":
+        if strategy == "isosurface":
             kw = dict(threshold=sc.threshold, inside_fraction=sc.inside_fraction,
                       outside_fraction=sc.outside_fraction)
-        return place_samples(sc.strategy, self.volume, count, seed=seed, scene=self.scene,
-                             **kw)
+        return place_samples(strategy, self.volume, count, seed=seed, scene=self.scene, **kw)
 
     def render_timed(self, field, light_sh=None, env=None):
         """Render at the headline size: (image, run_s, compile_s)."""
@@ -535,7 +535,9 @@ def scene_markdown(res: dict, a) -> str:
          f"{s['error_size'][0]}x{s['error_size'][1]} against the reference "
          f"({s['reference_directions']} directions). Ratios are to the dense grid with "
          f"{res['dense_baseline']} nodes along the longest axis (x: dense / row; render "
-         "x bare: row / bare march). † naive build timed on a node subset and extrapolated.",
+         "x bare: row / bare march); compile s: precompute + render compilation, apart "
+         "from the times. † naive build timed on a node subset and extrapolated by lookups;"
+         " * render timed at the error size and scaled by the shaded samples.",
          "",
          "| method | storage | precompute s | render s | compile s | field rel RMS | FLIP |"
          " PSNR dB | storage x | precompute x naive | precompute x sweep | render x |"
@@ -551,7 +553,7 @@ def scene_markdown(res: dict, a) -> str:
         pre = fnum(r.get("precompute_s"), ".2f") + ("†" if r.get("extrapolated") else "")
         L.append(
             f"| {name} | {fmt_bytes(r.get('storage_bytes'))} | {pre} | {rs_txt}"
-            f" | {fnum(r.get('compile_s'), '.1f')} | {fnum(r.get('field_rel_rms'), '.4f')}"
+            f" | {fnum(_compile(r), '.1f')} | {fnum(r.get('field_rel_rms'), '.4f')}"
             f" | {fnum(im.get('flip'), '.4f')} | {fnum(im.get('psnr_db'), '.2f')}"
             f" | {fnum(r.get('storage_ratio'), '.3g')}"
             f" | {fnum(r.get('precompute_ratio_naive'), '.3g')}"
@@ -597,6 +599,11 @@ def scene_markdown(res: dict, a) -> str:
     return "\n".join(L)
 
 
+def _compile(r):
+    c = [x for x in (r.get("compile_s"), r.get("precompute_compile_s")) if x is not None]
+    return sum(c) if c else None
+
+
 def markdown(result: dict, a) -> str:
     m = result["machine"]
     L = ["# The paper's table, measured", "",
@@ -626,14 +633,17 @@ def main(argv=None):
     p.add_argument("--scenes", default="paper,wdas", help="comma list of paper, wdas")
     p.add_argument("--size", type=int, help="render-timing image size (default 256; 64 quick)")
     p.add_argument("--error-size", type=int, help="image-error size (default 64; 24 quick)")
+    p.add_argument("--naive-max-nodes", type=int, default=4000,
+                   help="build the naive grid in full up to this many nodes (else extrapolate)")
+    p.add_argument("--naive-sample", type=int,
+                   help="nodes the naive build is timed on when extrapolated (2048; 256 quick)")
     p.add_argument("--out", type=Path, default=RESULTS / "bench_paper.json")
     a = p.parse_args(argv)
     q = a.quick
     a.size = a.size or (64 if q else 256)
     a.error_size = a.error_size or (24 if q else 64)
     a.probes = 500 if q else 2000
-    a.naive_sample = 256 if q else 2048
-    a.naive_max_nodes = 4000 if q else 4000
+    a.naive_sample = a.naive_sample or (256 if q else 2048)
     a.models = ["global", "local", "mls"]
     a.slow_models = () if q else ("mls",)
     t0 = time.perf_counter()
@@ -646,7 +656,7 @@ def main(argv=None):
             cfg = load_config(ROOT / "configs" / "paper.toml", over)
             if q:  # a quarter of the paper's resolution per axis
                 cfg = _with_resolution(cfg, [51, 43, 80])
-            a.dense = [10, 20] if q else [20, 40, 80]
+            a.dense = [10, 20] if q else [10, 20, 40, 80]
             a.dense_baseline = cfg.dense.resolution if not q else 20
             a.counts = [100, 400] if q else [250, 1000, 4000]
             a.mls_counts = [400] if q else [1000]

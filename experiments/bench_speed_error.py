@@ -159,13 +159,13 @@ class Bench:
             + " ".join(f"{k} {e['flip']:.4f}" for k, e in row["image"].items()))
         return row
 
-    def sample_set(self, count, bands):
-        key = (count, bands)
+    def sample_set(self, count, bands, strategy=None):
+        key = (count, bands, strategy)
         if key not in self.samples:
             sc = self.sc
 
             def run():
-                pts = sc.samples(count)
+                pts = sc.samples(count, strategy=strategy)
                 pts = getattr(pts, "points", pts)
                 return pts, transfer_at(sc.volume, pts, bands, **sc.tkw)
 
@@ -173,20 +173,23 @@ class Bench:
             self.samples[key] = (pts, vals, s, c)
         return self.samples[key]
 
-    def fitted(self, model, count, bands=4, degree=None, sweep=""):
+    def fitted(self, model, count, bands=4, degree=None, sweep="", strategy=None):
         sc = self.sc
         fitc = {}
         if degree is not None:
             fitc = {{"global": "degree", "local": "local_degree",
                      "mls": "mls_degree"}[model]: degree}
         cfg = with_overrides(sc.cfg, fit=fitc) if fitc else sc.cfg
-        pts, vals, s_s, s_c = self.sample_set(count, bands)
+        pts, vals, s_s, s_c = self.sample_set(count, bands, strategy)
+        strategy = strategy or cfg.sampling.strategy
+        tag = "" if strategy == "isosurface" else f" {strategy}"
         field, f_s, f_c = timed(lambda: _fit_model(model, cfg, pts, vals, sc.volume),
                                 repeat=False)
         deg = {"global": cfg.fit.degree, "local": cfg.fit.local_degree,
                "mls": cfg.fit.mls_degree}[model]
-        return self.measure(field, bands, label=f"{model} d{deg} n{count} L{bands}",
+        return self.measure(field, bands, label=f"{model} d{deg} n{count} L{bands}{tag}",
                             kind="fitted", model=model, samples=count, degree=deg,
+                            strategy=strategy,
                             sweep=sweep, precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
                             precompute_compile_s=s_c + f_c), field
 
@@ -415,6 +418,20 @@ def where_it_loses(rows, light_names) -> list[str]:
     dense = [r for r in rows if r["kind"] == "dense" and r["bands"] == 4]
     fits = [r for r in rows if r["kind"] == "fitted" and r["bands"] == 4]
     for ln in light_names:
+        for d in sorted(dense, key=lambda r: r["storage_bytes"]):
+            ok = [f for f in fits if f["image"][ln]["flip"] <= d["image"][ln]["flip"]]
+            if ok:
+                f = min(ok, key=lambda r: r["storage_bytes"])
+                out.append(f"{ln}: {f['label']} (FLIP {f['image'][ln]['flip']:.4f}, "
+                           f"{fmt_bytes(f['storage_bytes'])}) matches {d['label']} (FLIP "
+                           f"{d['image'][ln]['flip']:.4f}, {fmt_bytes(d['storage_bytes'])}): "
+                           f"storage dense / fit {d['storage_bytes'] / f['storage_bytes']:.3g}x, "
+                           f"render time dense / fit {d['render_s'] / f['render_s']:.2f}x")
+            else:
+                out.append(f"{ln}: no fitted field reaches {d['label']}'s FLIP "
+                           f"{d['image'][ln]['flip']:.4f} ({fmt_bytes(d['storage_bytes'])})")
+                break
+    for ln in light_names:
         if 4 in ex:
             e4 = ex[4]["image"][ln]["flip"]
             bestfit = min(fits, key=lambda r: r["image"][ln]["flip"]) if fits else None
@@ -587,6 +604,8 @@ def main(argv=None):
         b.fitted("global", nfix, degree=d, sweep="degree")
     for d in ([1] if q else [1, 3]):
         b.fitted("local", nfix, degree=d, sweep="degree")
+    for model in ("global", "local"):  # placement: the paper's isosurface vs density
+        b.fitted(model, nfix, sweep="strategy", strategy="density")
     dres = [8, 16] if q else [8, 12, 16, 24, 32, 48]
     for R in dres:
         _, f = b.dense(R)
