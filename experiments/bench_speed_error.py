@@ -128,6 +128,7 @@ class Bench:
         self.probe_t = {}
         self.samples = {}
         self.rows: list[dict] = []
+        self.samples_T = None
 
     def probe_values(self, bands):
         if bands not in self.probe_t:
@@ -143,16 +144,33 @@ class Bench:
             out[name] = image_error(img, self.refs[name])
         return out
 
-    def measure(self, field, bands, **info):
+    def measure(self, field, bands, slow=False, **info):
         sc = self.sc
         l = lighting.project_sh(self.envs["sun12"], bands)
-        _, r, c = timed(lambda: render.render_image(sc.volume, field, l, sc.cam,
-                                                    background=self.envs["sun12"], **sc.rkw),
-                        repeat=True)
         ti = sc.error_images(field)
+        extra = {}
+        if slow:  # too slow to render twice at --size: time at the error size and scale
+            if self.samples_T is None:
+                from shfit.fit import fit_polynomial
+
+                pts = sc.samples(64)
+                cheap = fit_polynomial(pts, transfer_at(sc.volume, pts, 1, **sc.tkw), 1)
+                self.samples_T = render.transfer_images(sc.volume, cheap, sc.cam,
+                                                        **sc.rkw).samples
+            _, r, c = timed(lambda: render.relight(sc.error_images(field), l,
+                                                   background=self.envs["sun12"]),
+                            repeat=True)
+            scale = self.samples_T / max(ti.samples, 1)
+            extra = dict(render_extrapolated=True, render_s_error_size=r, render_scale=scale)
+            r *= scale
+        else:
+            _, r, c = timed(lambda: render.render_image(
+                sc.volume, field, l, sc.cam, background=self.envs["sun12"], **sc.rkw),
+                repeat=True)
         fe = float(metrics.field_rel_rms(field.eval(self.probes), self.probe_values(bands)))
         row = dict(**info, bands=bands, storage_bytes=int(field.storage_bytes),
-                   render_s=r, compile_s=c, field_rel_rms=fe, image=self.errors(ti, bands))
+                   render_s=r, compile_s=c, field_rel_rms=fe, image=self.errors(ti, bands),
+                   **extra)
         self.rows.append(row)
         log(f"{row['label']:<28} {fmt_bytes(row['storage_bytes']):>9} pre "
             f"{fnum(row.get('precompute_s'), '.2f'):>6} s render {r:.3f} s field {fe:.4f} "
@@ -187,7 +205,8 @@ class Bench:
                                 repeat=False)
         deg = {"global": cfg.fit.degree, "local": cfg.fit.local_degree,
                "mls": cfg.fit.mls_degree}[model]
-        return self.measure(field, bands, label=f"{model} d{deg} n{count} L{bands}{tag}",
+        return self.measure(field, bands, slow=model in self.a.slow_models,
+                            label=f"{model} d{deg} n{count} L{bands}{tag}",
                             kind="fitted", model=model, samples=count, degree=deg,
                             strategy=strategy,
                             sweep=sweep, precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
@@ -466,13 +485,15 @@ def markdown(res, a) -> str:
          + " | ".join(f"FLIP {n}" for n in names) + " |",
          "|---|---:|---:|---:|---:|" + "---:|" * len(names)]
     for r in res["rows"]:
-        rs = fnum(r.get("render_s"), ".3f") if r.get("render_s") is not None else \
+        rs = fnum(r.get("render_s"), ".3f") + ("*" if r.get("render_extrapolated") else "") \
+            if r.get("render_s") is not None else \
             f"{fnum(r.get('render_s_error_size'), '.1f')} @{a.error_size}"
         L.append(f"| {r['label']} | {fmt_bytes(r.get('storage_bytes'))} |"
                  f" {fnum(r.get('precompute_s'), '.2f')} | {rs} |"
                  f" {fnum(r.get('field_rel_rms'), '.4f')} | "
                  + " | ".join(fnum(r["image"][n]["flip"], ".4f") for n in names) + " |")
-    L += ["", "Where it loses and where it wins (measured):", ""]
+    L += ["", "\\* render timed at the error size and scaled by the shaded samples (MLS "
+          "evaluates slowly).", "", "Where it loses and where it wins (measured):", ""]
     L += [f"- {s}" for s in res["statements"]]
     fl = res["render_floor"]["rows"]
     L += ["", f"## Render against its floor ({res['render_floor']['size']}^2, same view)", "",
@@ -590,7 +611,8 @@ def main(argv=None):
     res["references"] = b.ref_s
 
     counts = [100, 400] if q else [125, 250, 500, 1000, 2000, 4000]
-    mls_counts = [400] if q else [250, 1000, 4000]
+    mls_counts = [400] if q else [1000, 4000]
+    a.slow_models = () if q else ("mls",)
     nfix = 400 if q else 2000
     keep = {}
     for n in counts:
