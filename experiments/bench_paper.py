@@ -473,6 +473,28 @@ def equal_error(rows) -> dict:
                      precompute_ratio_sweep=ratio(d["precompute_s"], f["precompute_s"]),
                      naive_extrapolated=naive["extrapolated"],
                      render_ratio=ratio(d["render_s"], f["render_s"]))
+            # The dense grid of exactly the fit's FLIP, interpolated log-log between the
+            # two grids run that bracket it (a fairer equal-error figure than the next
+            # grid up, which is 8x bigger per doubling of R).
+            worse = [k for k, g in sweeps.items() if _flip(g) > _flip(f)
+                     and g["storage_bytes"] < d["storage_bytes"]]
+            if worse:
+                g = sweeps[max(worse, key=lambda k: sweeps[k]["storage_bytes"])]
+                gn = rows[f"dense_naive@{g['longest']}"]
+                t = (math.log(_flip(f)) - math.log(_flip(g))) / \
+                    (math.log(_flip(d)) - math.log(_flip(g)))
+
+                def lerp(x0, x1, t=t):
+                    return math.exp(math.log(x0) + t * (math.log(x1) - math.log(x0)))
+
+                st = lerp(g["storage_bytes"], d["storage_bytes"])
+                sw = lerp(g["precompute_s"], d["precompute_s"])
+                nv = lerp(gn["precompute_s"], naive["precompute_s"])
+                e.update(interp=dict(between=[f"dense_sweep@{g['longest']}", k], t=t,
+                                     storage_bytes=st, sweep_s=sw, naive_s=nv),
+                         storage_ratio_interp=ratio(st, f["storage_bytes"]),
+                         precompute_ratio_naive_interp=ratio(nv, f["precompute_s"]),
+                         precompute_ratio_sweep_interp=ratio(sw, f["precompute_s"]))
         else:
             e.update(dense=None, note="no dense grid run reaches this FLIP")
         out["dense_matching_fit"].append(e)
@@ -502,6 +524,12 @@ def targets(rows, eq) -> list[dict]:
         out.append(dict(target=what, want=f">= {TARGETS[tkey]:g}x", measured=v,
                         reached=None if v is None else bool(v >= TARGETS[tkey]),
                         pair=None if e is None else f"{e.get('fit')} vs {e.get('dense')}"))
+        v, e = best(key + "_interp")
+        if v is not None:
+            out.append(dict(target=what + " (dense interpolated log-log to the fit's FLIP)",
+                            want=f">= {TARGETS[tkey]:g}x", measured=v,
+                            reached=bool(v >= TARGETS[tkey]),
+                            pair=f"{e['fit']} vs {' / '.join(e['interp']['between'])}"))
     # Render: fastest fitted vs the baseline dense grid; vs bare march.
     if fits:
         k = min(fits, key=lambda k: fits[k]["render_s"])
@@ -576,9 +604,12 @@ def scene_markdown(res: dict, a) -> str:
             L.append(f"| {e['dense']} | {fnum(e['dense_flip'], '.4f')} | none (best: "
                      f"{e['best_fit']}, FLIP {fnum(e['best_fit_flip'], '.4f')}) | - | - | - |"
                      " - | - | - |")
-    L += ["", "| fitted field | its FLIP | smallest dense grid with FLIP <= | its FLIP |"
-          " storage x | precompute x naive | precompute x sweep | render x |",
-          "|---|---:|---|---:|---:|---:|---:|---:|"]
+    L += ["", "(interp: the dense grid of exactly the fit's FLIP, storage and build times "
+          "interpolated log-log in FLIP between the two grids run that bracket it.)", "",
+          "| fitted field | its FLIP | smallest dense grid with FLIP <= | its FLIP |"
+          " storage x | precompute x naive | precompute x sweep | render x |"
+          " storage x interp | precompute x naive interp | precompute x sweep interp |",
+          "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for e in eq["dense_matching_fit"]:
         if e.get("dense"):
             L.append(f"| {e['fit']} | {fnum(e['fit_flip'], '.4f')} | {e['dense']} |"
@@ -586,10 +617,13 @@ def scene_markdown(res: dict, a) -> str:
                      f" {fnum(e['precompute_ratio_naive'], '.3g')}"
                      f"{'†' if e['naive_extrapolated'] else ''} |"
                      f" {fnum(e['precompute_ratio_sweep'], '.3g')} |"
-                     f" {fnum(e['render_ratio'], '.2f')} |")
+                     f" {fnum(e['render_ratio'], '.2f')} |"
+                     f" {fnum(e.get('storage_ratio_interp'), '.3g')} |"
+                     f" {fnum(e.get('precompute_ratio_naive_interp'), '.3g')} |"
+                     f" {fnum(e.get('precompute_ratio_sweep_interp'), '.3g')} |")
         else:
             L.append(f"| {e['fit']} | {fnum(e['fit_flip'], '.4f')} | none of the grids run"
-                     " | - | - | - | - | - |")
+                     " | - | - | - | - | - | - | - | - |")
     L += ["", "**Targets** (measured in this run):", "",
           "| target | want | measured | reached | pair |", "|---|---|---:|---|---|"]
     for t in res["targets"]:
