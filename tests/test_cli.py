@@ -189,28 +189,30 @@ def _results(path):
 def test_ablation_resumes_after_sigkill(tiny, tmp_path):
     out = tmp_path / "abl"
     cmd = [sys.executable, "-m", "shfit.cli", "ablate", str(tiny), "--out", str(out),
-           "--quiet", "--sweep", "sampling.count=40,50,60", "--sweep", "fit.degree=1,2",
-           "--set", 'fit.model="global"']
+           "--quiet", "--sweep", "sampling.count=40,60", "--sweep", "fit.degree=1,2",
+           "--set", 'fit.model="global"', "--set", 'render.methods=["reference", "fitted"]']
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     results = out / "results.jsonl"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
-        if len(_results(results)) >= 2:
+        if len(_results(results)) >= 1:
             break
         time.sleep(0.2)
     if proc.poll() is None:
         proc.send_signal(signal.SIGKILL)
     proc.wait()
     before = _results(results)
-    assert 1 <= len(before) <= 6
+    # killed mid-sweep: something finished, something left (else the test is vacuous)
+    assert proc.returncode == -signal.SIGKILL
+    assert 1 <= len(before) < 4
     done_before = {r["run_id"] for r in before}
     # rerun completes the rest and keeps what was finished
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     after = _results(results)
     ids = [x["run_id"] for x in after]
-    assert len(after) == 6 and len(set(ids)) == 6
+    assert len(after) == 4 and len(set(ids)) == 4
     assert done_before <= set(ids)
     for name in ("error_vs_samples.png", "error_vs_degree.png", "speed_vs_error.png",
                  "gallery.png"):
@@ -218,4 +220,4 @@ def test_ablation_resumes_after_sigkill(tiny, tmp_path):
     # a third run does nothing new
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0
-    assert len(_results(results)) == 6
+    assert len(_results(results)) == 4
