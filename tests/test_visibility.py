@@ -5,8 +5,13 @@ to the trilinear interpolation error of the voxelised blob; the transfer vector 
 the quadrature of ``exp(-tau)`` against the SH; a homogeneous ball's centre sees
 ``exp(-sigma R)`` in every direction; the midpoint march converges at second order;
 empty space gives ``V = 1`` exactly; opaque media give ``V = 0`` with finite
-gradients; results do not depend on the chunking; the swept dense grid agrees with
-the naive one, the more closely the finer the grid.
+(zero) gradients; results do not depend on the chunking; early termination moves
+``V`` by less than ``exp(-tau_cutoff)`` and cuts the work; empty-space skipping changes
+nothing beyond round-off; the march runs and differentiates inside ``jax.jit``; the
+swept dense grid agrees with the naive one, the more closely the finer the grid.
+
+Compilation dominates the file's time, so tests share shapes: the cutoff and the
+skip flag are traced (no recompilation), and tests reuse point / direction counts.
 """
 
 from __future__ import annotations
@@ -105,7 +110,8 @@ def test_transfer_is_quadrature_of_closed_form_visibility():
 def test_homogeneous_ball_centre():
     sc = homogeneous_ball(32, radius=0.6, sigma_scale=2.0)
     vol, R, s = sc.volume, sc.params["radius"], sc.params["sigma_scale"]
-    t = np.asarray(vis.transfer_at(vol, jnp.zeros((1, 3)), 4, directions=512), float)[0]
+    # Same shapes as the test above (4 points, 128 directions, 4 bands): one compile.
+    t = np.asarray(vis.transfer_at(vol, jnp.zeros((4, 3)), 4, directions=128), float)[0]
     expect = SQRT_4PI * math.exp(-s * R)
     # The voxelised surface is smeared over about one voxel (partial volumes, then
     # trilinear): the radius seen along a ray is R +- h, so V within exp(-s R) e^{+-s h}.
@@ -126,8 +132,11 @@ def test_step_convergence_second_order(x64):
     dirs = jnp.asarray(_random_dirs(rng, 12))
     h0 = 0.37 * float(vol.voxel_size[0])  # incommensurate with the voxels
 
+    n_max = vis._num_steps(vol, h0 / 64)  # one static trip count: one compile
+
     def tau(h):
-        return -np.log(np.asarray(vis.transmittance(vol, pts, dirs, step=h)))
+        return -np.log(np.asarray(vis.transmittance(vol, pts, dirs, step=h,
+                                                    max_steps=n_max)))
 
     ref = tau(h0 / 64)
     errs = [np.sqrt(np.mean((tau(h0 / 2**i) - ref) ** 2)) for i in range(3)]
@@ -136,27 +145,33 @@ def test_step_convergence_second_order(x64):
 
 
 def test_empty_volume_is_fully_visible():
-    vol = empty_scene(12).volume
+    # Shapes of `_cloud_case` and of the 12^3 / 2-point tests: no new compilation.
+    vol = empty_scene(24).volume
     rng = np.random.default_rng(0)
-    pts = jnp.asarray(rng.uniform(-1.2, 1.2, (20, 3)), jnp.float32)
-    dirs, w = sphere_rule(64)
-    V = vis.transmittance(vol, pts, dirs)
-    np.testing.assert_array_equal(np.asarray(V), 1.0)
-    t = vis.transfer_at(vol, pts, 3, directions=64)
-    ones = project(jnp.ones(64), dirs, w, 3)
+    pts = jnp.asarray(rng.uniform(-1.2, 1.2, (37, 3)), jnp.float32)
+    dirs, _ = sphere_rule(48)
+    for skip in (True, False):
+        V = vis.transmittance(vol, pts, dirs, skip_empty=skip)
+        np.testing.assert_array_equal(np.asarray(V), 1.0)
+    d32, w32 = sphere_rule(32)
+    t = vis.transfer_at(empty_scene(12).volume, pts[:2], 2, directions=32)
+    ones = project(jnp.ones(32), d32, w32, 2)
     np.testing.assert_allclose(t, jnp.broadcast_to(ones, t.shape), atol=F32_SUM_TOL)
     np.testing.assert_allclose(t[:, 0], SQRT_4PI, rtol=F32_SUM_TOL)
 
 
 def test_opaque_volume_zero_visibility_finite_gradients():
-    dens = jnp.ones((6, 6, 6), jnp.float32)
+    dens = jnp.ones((12, 12, 12), jnp.float32)  # the shapes of `test_inside_jit...`
     vol = Volume(dens, sigma_scale=1e4)  # optical depth >= 1e4 from inside
     pts = jnp.asarray([[0.1, -0.2, 0.3], [0.0, 0.5, -0.5]], jnp.float32)
     t = vis.transfer_at(vol, pts, 2, directions=32)
     np.testing.assert_array_equal(np.asarray(t), 0.0)
     g_p, g_d = jax.grad(lambda p, d: vis.transfer_at(vol.replace(density=d), p, 2,
                                                      directions=32).sum(), (0, 1))(pts, dens)
-    assert np.all(np.isfinite(g_p)) and np.all(np.isfinite(g_d))
+    # Every ray stopped at the cutoff (V = 0): the derivative of the terminated primal
+    # is exactly zero (the true one is below exp(-1e4 * 0.1)).
+    np.testing.assert_array_equal(np.asarray(g_p), 0.0)
+    np.testing.assert_array_equal(np.asarray(g_d), 0.0)
 
 
 def test_gradients_match_finite_differences(x64):
@@ -168,34 +183,114 @@ def test_gradients_match_finite_differences(x64):
     def f(p):
         return vis.transfer_at(vol, p, 2, directions=32)
 
-    _, jvp = jax.jvp(f, (pts,), (v,))
-    # The march is piecewise smooth in the point (a new partial step starts whenever
-    # the path length crosses a multiple of the step), so the difference is taken
-    # small enough to stay on one piece: truncation O(eps^2), round-off ~1e-16 / eps.
+    c = jnp.asarray(np.random.default_rng(4).normal(size=(2, 4)))
+
+    def loss(p):
+        return jnp.vdot(f(p), c)
+
+    # Reverse mode (the custom JVP, linearised and transposed) against a central
+    # difference. The march is piecewise smooth in the point (a new partial step
+    # starts whenever the path length crosses a multiple of the step), so the
+    # difference is taken small enough to stay on one piece: truncation O(eps^2),
+    # round-off ~1e-16 / eps.
     eps = 1e-7
-    fd = (f(pts + eps * v) - f(pts - eps * v)) / (2 * eps)
-    np.testing.assert_allclose(jvp, fd, atol=1e-7, rtol=1e-6)
-    g = jax.grad(lambda p: jnp.vdot(f(p), jnp.ones((2, 4))))(pts)
-    np.testing.assert_allclose(jnp.vdot(g, v), jvp.sum(), rtol=1e-10)
+    fd = (loss(pts + eps * v) - loss(pts - eps * v)) / (2 * eps)
+    g = jax.grad(loss)(pts)
+    np.testing.assert_allclose(jnp.vdot(g, v), fd, atol=1e-7, rtol=1e-6)
+    assert abs(float(fd)) > 1e-3  # a real derivative
+
+
+def _cloud_case():
+    """sphere_cloud 24^3 with 37 points (30 inside the box, 7 near its corners, outside
+    the occupied box) and 48 directions: the shapes shared by the march tests below."""
+    vol = sphere_cloud(24).volume
+    rng = np.random.default_rng(2)
+    inside = rng.uniform(vol.bbox_min, vol.bbox_max, (30, 3))
+    corners = 0.97 * np.sign(rng.normal(size=(7, 3))) * np.asarray(vol.bbox_max)
+    pts = jnp.asarray(np.concatenate([inside, corners]), jnp.float32)
+    dirs, _ = sphere_rule(48)
+    return vol, pts, dirs
+
+
+def _plain_V(vol, pts, dirs):
+    h = vis.default_step(vol)
+    return jnp.exp(-vis._tau_plain(vol, pts, dirs, h, vis._num_steps(vol, h), 16))
 
 
 def test_chunk_size_independence_and_plain_march():
-    vol = sphere_cloud(24).volume
-    rng = np.random.default_rng(2)
-    pts = jnp.asarray(rng.uniform(vol.bbox_min, vol.bbox_max, (37, 3)), jnp.float32)
-    dirs, _ = sphere_rule(48)
+    vol, pts, dirs = _cloud_case()
     V = vis.transmittance(vol, pts, dirs)
     # Per-ray arithmetic is the same whatever the grouping: bitwise equal.
     np.testing.assert_array_equal(V, vis.transmittance(vol, pts, dirs, chunk=5, block=77))
-    # The fast march (sorted rays, blocks, while loop) is the plain fixed-trip march.
-    h = vis.default_step(vol)
-    plain = jnp.exp(-vis._tau_plain(vol, pts, dirs, h, vis._num_steps(vol, h), 16))
-    np.testing.assert_allclose(V, plain, atol=F32_SUM_TOL)
+    # The fast march (queued rays, lane pool, clipping, cutoff) is the plain
+    # fixed-trip march over the whole box.
+    np.testing.assert_allclose(V, _plain_V(vol, pts, dirs), atol=F32_SUM_TOL)
+
+
+def test_empty_space_skipping_is_exact():
+    vol, pts, dirs = _cloud_case()
+    V = np.asarray(vis.transmittance(vol, pts, dirs))
+    V_full = np.asarray(vis.transmittance(vol, pts, dirs, skip_empty=False))
+    np.testing.assert_allclose(V, V_full, atol=F32_SUM_TOL)
+    # Rays that miss the occupied box see nothing: V = 1 exactly.
+    lo, hi, _ = vis.occupied_box(vol)
+    t0, t1 = ray_box(pts[:, None], dirs[None], lo, hi)
+    miss = np.asarray(t1 <= t0)
+    assert miss.sum() > 20 and np.any(np.asarray(vol.bbox_max - hi) > 0)  # real skipping
+    np.testing.assert_array_equal(V[miss], 1.0)
+    # ... and the density really is zero outside the occupied box (brute force).
+    d = np.asarray(vol.density) > 0
+    u = (np.argwhere(d) + 0.5) * np.asarray(vol.voxel_size) + np.asarray(vol.bbox_min)
+    assert np.all(u - np.asarray(vol.voxel_size) > np.asarray(lo))
+    assert np.all(u + np.asarray(vol.voxel_size) < np.asarray(hi))
+    assert (vis.march_lookups(vol, pts, dirs)
+            < 0.9 * vis.march_lookups(vol, pts, dirs, skip_empty=False))
+
+
+def test_early_termination_bound_and_work():
+    vol, pts, dirs = _cloud_case()
+    thick = vol.replace(sigma_scale=150.0)  # traced: the same compilation as above
+    cut = vis.TAU_CUTOFF["float32"]
+    V = np.asarray(vis.transmittance(thick, pts, dirs), np.float64)
+    V_inf = np.asarray(vis.transmittance(thick, pts, dirs, tau_cutoff=math.inf), np.float64)
+    tau = -np.log(np.maximum(V_inf, 1e-300))
+    assert 0.1 < np.mean(V == 0) < 0.9  # the test sees termination, and lit rays
+    # V = 0 exactly where the march reached the cutoff, unchanged elsewhere.
+    np.testing.assert_array_equal(V[tau > cut + 0.1], 0.0)
+    np.testing.assert_array_equal(V[V > 0], V_inf[V > 0])
+    assert np.abs(V - V_inf).max() <= math.exp(-cut)
+    # The transfer error bound: |dt_k| <= 4 pi exp(-cut) max|Y_k| (weights sum to 4 pi).
+    d48, w48 = sphere_rule(48)
+    Yw = np.asarray(sh_basis(d48, 3), np.float64) * np.asarray(w48, np.float64)[:, None]
+    max_y = np.abs(np.asarray(sh_basis(d48, 3), np.float64)).max(axis=0)
+    assert np.all(np.abs((V - V_inf) @ Yw) <= 4 * math.pi * math.exp(-cut) * max_y + 1e-12)
+    # The work follows the rays' actual (terminated) lengths.
+    assert (vis.march_lookups(thick, pts, dirs)
+            < 0.8 * vis.march_lookups(thick, pts, dirs, tau_cutoff=math.inf))  # 0.68
+
+
+def test_inside_jit_with_traced_volume():
+    vol, _ = _blob(12)
+    pts = jnp.asarray([[0.1, 0.2, 0.3], [-0.4, 0.1, 0.0]], jnp.float32)
+    eager = vis.transfer_at(vol, pts, 2, directions=32)
+    traced = jax.jit(lambda v, p: vis.transfer_at(v, p, 2, directions=32))(vol, pts)
+    np.testing.assert_allclose(traced, eager, atol=F32_SUM_TOL)
+    n = vis._num_steps(vol, vis.default_step(vol))
+
+    def loss(p, d, **kw):  # as in the opaque test: the eager gradient is shared
+        return vis.transfer_at(vol.replace(density=d), p, 2, directions=32, **kw).sum()
+
+    g_eager = jax.grad(loss, 1)(pts, vol.density)
+    g_jit = jax.jit(jax.grad(lambda d: loss(pts, d, max_steps=n)))(vol.density)
+    np.testing.assert_allclose(g_jit, g_eager, atol=F32_SUM_TOL)
+    assert float(jnp.abs(g_eager).max()) > 0.1
+    with pytest.raises(ValueError, match="max_steps"):  # a traced box: no trip count
+        jax.jit(jax.grad(lambda v: vis.transfer_at(v, pts, 2, directions=32).sum()))(vol)
 
 
 def test_dtypes(x64):
     vol, _ = _blob(12)
-    p32 = jnp.asarray([[0.1, 0.2, 0.3]], jnp.float32)
+    p32 = jnp.asarray([[0.1, 0.2, 0.3], [-0.4, 0.1, 0.0]], jnp.float32)
     t32 = vis.transfer_at(vol, p32, 2, directions=32)
     assert t32.dtype == jnp.float32
     vol64 = vol.replace(density=jnp.asarray(vol.density, jnp.float64))
@@ -215,6 +310,9 @@ def test_dtypes(x64):
         (dict(directions=0), "directions"),
         (dict(bands=0), "bands"),
         (dict(rule="grid"), "rule"),
+        (dict(tau_cutoff=0.0), "tau_cutoff"),
+        (dict(tau_cutoff=float("nan")), "tau_cutoff"),
+        (dict(max_steps=2), "max_steps"),
     ],
 )
 def test_bad_input(kwargs, match):
