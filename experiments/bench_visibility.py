@@ -29,6 +29,21 @@ Convergence (4 bands, sphere_cloud): relative RMS of ``t`` at points in the box
 against a reference, (a) vs directions at the default step (reference 4096
 directions), (b) vs step at 256 directions (reference step 1/8 voxel).
 
+Thick cloud (``thick``): sphere_cloud 64^3 at sigma_scale 12 (the default) and 48, 2048
+points drawn proportional to density (`shfit.sampling.density_samples`), 256
+directions, 4 bands, the current march against the one of git revision
+``--baseline-rev`` (loaded from git into a side module, same process, interleaved
+repeats). ``lookups_done`` is `shfit.visibility.march_lookups` (steps inside the
+occupied box up to the cutoff; the baseline's is `count_lookups`, all steps to the box
+exit); ``Mlookups_per_s`` divides each march's own lookups by its time, ``points_per_s``
+is what users feel.
+
+Reference render (``reference``): `shfit.render.render_reference` at 64x64 on
+``make_scene("sphere_cloud", 64)``, 512 directions, the bench_render camera and sky,
+with the current ``transmittance`` and the baseline's (patched into `shfit.visibility`).
+
+The machine is shared: ``os.getloadavg()`` is recorded beside the numbers.
+
 Machine: whatever runs it (recorded in the JSON); the figures quoted in the module
 docstring of `shfit.visibility` come from the 2-core CPU box.
 """
@@ -37,9 +52,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -52,6 +70,111 @@ from shfit.scenes import PAPER_RESOLUTION, make_scene
 from shfit.sh import sphere_rule
 
 OUT = Path(__file__).resolve().parent / "results" / "bench_visibility.json"
+ROOT = Path(__file__).resolve().parents[1]
+#: The march before early termination and empty-space skipping.
+BASELINE_REV = "4d3d8cd"
+
+
+def load_baseline(rev):
+    """`shfit.visibility` as of git revision ``rev``, as module ``shfit._vis_baseline``."""
+    src = subprocess.check_output(["git", "show", f"{rev}:shfit/visibility.py"], cwd=ROOT,
+                                  text=True)
+    spec = importlib.util.spec_from_loader("shfit._vis_baseline", loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "shfit"
+    sys.modules[mod.__name__] = mod
+    exec(compile(src, f"shfit/visibility.py@{rev}", "exec"), mod.__dict__)
+    return mod
+
+
+def interleaved(fns, repeats):
+    """Compile each of ``fns`` (first call), then time them round-robin ``repeats``
+    times: ``{name: (best_run_s, compile_s)}`` (less sensitive to a shared machine's
+    load swings than timing one after the other)."""
+    first, best = {}, {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        first[name] = time.perf_counter() - t0
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
+    return {k: (best[k], max(first[k] - best[k], 0.0)) for k in fns}
+
+
+def bench_thick(base, repeats, n_points=2048, directions=256, bands=4, res=64,
+                sigmas=(12.0, 48.0)):
+    from shfit.sampling import density_samples
+
+    rows = []
+    dirs, _ = sphere_rule(directions)
+    for sigma in sigmas:
+        vol = make_scene("sphere_cloud", res, sigma_scale=sigma).volume
+        pts = density_samples(vol, n_points, seed=0)
+        load = os.getloadavg()
+        times = interleaved({
+            "baseline": lambda vol=vol, pts=pts: base.transfer_at(vol, pts, bands,
+                                                                  directions=directions),
+            "current": lambda vol=vol, pts=pts: vis.transfer_at(vol, pts, bands,
+                                                                directions=directions),
+        }, repeats)
+        box = vis.count_lookups(vol, pts, dirs)
+        done = vis.march_lookups(vol, pts, dirs)
+        V = np.asarray(vis.transmittance(vol, pts, dirs, tau_cutoff=float("inf")))
+        t_cur = vis.transfer_at(vol, pts, bands, directions=directions)
+        t_base = base.transfer_at(vol, pts, bands, directions=directions)
+        for name, lookups in (("baseline", box), ("current", done)):
+            run, comp = times[name]
+            rows.append(dict(method=f"transfer_at[{name}]", sigma_scale=sigma,
+                             shape=[res] * 3, points=n_points, directions=directions,
+                             bands=bands, lookups_done=lookups, lookups_box=box,
+                             run_s=run, compile_s=comp, points_per_s=n_points / run,
+                             Mlookups_per_s=lookups / run / 1e6, loadavg=list(load)))
+            print(f"thick sigma {sigma:4.0f} {name:8s} run {run:7.3f}s compile {comp:5.2f}s"
+                  f" {n_points / run:9.0f} points/s {lookups / run / 1e6:7.1f} M lookups/s"
+                  f" ({lookups / 1e6:.1f} M lookups; load {load[0]:.1f})", flush=True)
+        rows[-1].update(
+            speedup=times["baseline"][0] / times["current"][0],
+            frac_rays_terminated=float(np.mean(V < np.exp(-vis.TAU_CUTOFF["float32"]))),
+            max_abs_diff_vs_baseline=float(jnp.max(jnp.abs(t_cur - t_base))))
+    return rows
+
+
+def bench_reference(base, repeats, size=64, directions=512):
+    from shfit import lighting, render
+
+    vol = make_scene("sphere_cloud", 64).volume
+    env = lighting.sky((0.25, 0.45, 1.0), (0.95, 0.95, 1.0), (0.35, 0.3, 0.25),
+                       sun_dir=(0.6, -0.5, 0.65), sun_size_deg=3.0, sun_strength=30.0)
+    cam = render.Camera((0.35, -3.2, 0.45), (0.0, 0.0, 0.0), fov=42.0, width=size,
+                        height=size)
+    occ = render.build_occupancy(vol)
+    current = vis.transmittance
+
+    def run(tr):
+        def fn():
+            vis.transmittance = tr
+            try:
+                return render.render_reference(vol, env, cam, directions=directions,
+                                               occupancy=occ)
+            finally:
+                vis.transmittance = current
+        return fn
+
+    load = os.getloadavg()
+    times = interleaved({"baseline": run(base.transmittance), "current": run(current)},
+                        repeats)
+    a, b = np.asarray(run(base.transmittance)()), np.asarray(run(current)())
+    out = dict(size=size, directions=directions, loadavg=list(load),
+               max_abs_diff=float(np.abs(a - b).max()), max_value=float(np.abs(a).max()))
+    for name, (r, c) in times.items():
+        out[name] = dict(render_s=r, compile_s=c)
+        print(f"render_reference {size}^2 {directions} dirs {name:8s} {r:7.2f}s"
+              f" (compile {c:.1f}s; load {load[0]:.1f})", flush=True)
+    out["speedup"] = times["baseline"][0] / times["current"][0]
+    return out
 
 
 @contextlib.contextmanager
@@ -174,8 +297,24 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small smoke run (< 1 minute)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--baseline-rev", default=BASELINE_REV)
+    ap.add_argument("--only-new", action="store_true",
+                    help="only the thick-cloud and reference-render comparisons")
     args = ap.parse_args()
     q = args.quick
+    base = load_baseline(args.baseline_rev)
+    load0 = os.getloadavg()
+    thick = bench_thick(base, args.repeats, n_points=256 if q else 2048, res=24 if q else 64)
+    reference = bench_reference(base, max(1, args.repeats - 1), size=16 if q else 64)
+    if args.only_new:
+        result = dict(machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
+                                   jax=jax.__version__, backend=jax.default_backend(),
+                                   loadavg_start=list(load0),
+                                   loadavg_end=list(os.getloadavg())),
+                      quick=q, baseline_rev=args.baseline_rev, thick=thick,
+                      reference=reference)
+        _write(args.out, result)
+        return
     rows, gathers = [], []
     sizes = [(24, 24, 24)] if q else [(64, 64, 64), PAPER_RESOLUTION]
     for shape in sizes:
@@ -202,12 +341,11 @@ def main():
                        [64, 256] if q else [64, 128, 256, 512, 1024],
                        [1.0, 0.5] if q else [2.0, 1.0, 0.5, 0.25])
     result = dict(machine=dict(platform=platform.platform(), cpus=os.cpu_count(),
-                               jax=jax.__version__, backend=jax.default_backend()),
-                  quick=q, gather_limit=gathers, rows=rows, convergence=conv)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, args.out)
+                               jax=jax.__version__, backend=jax.default_backend(),
+                               loadavg_start=list(load0), loadavg_end=list(os.getloadavg())),
+                  quick=q, baseline_rev=args.baseline_rev, gather_limit=gathers, rows=rows,
+                  convergence=conv, thick=thick, reference=reference)
+    _write(args.out, result)
     print()
     for g in gathers:
         print(f"gather limit {g['shape']}: {g['Mgathers_per_s']:.0f} M gathers/s "
@@ -216,7 +354,14 @@ def main():
         print(f"directions {r['directions']:5d}: rel RMS {r['rel_rms']:.4f}")
     for r in conv["by_step"]["rows"]:
         print(f"step {r['step_voxels']:5.2f} vox: rel RMS {r['rel_rms']:.5f}")
-    print(f"wrote {args.out}")
+
+
+def _write(out, result):
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out)
+    print(f"wrote {out}")
 
 
 def _fmt(r):

@@ -11,20 +11,43 @@ its true length, so for a density that is smooth along the ray the error is
 never leaves the box, so the outside-zero rule is implicit).
 
 **Fast march** (`transmittance`, `transfer_at`). Each chunk of points makes
-``chunk * D`` rays; the rays are sorted by their length inside the box and marched in
-blocks of ``block`` rays, each block only as far as its own longest ray (a
-``while_loop``), so the work is ``~ Σ_rays ceil(len / h)`` rather than
-``rays * diag / h``. Density comes from an edge-padded flat copy of the grid with
-int32 offsets (eight scalar gathers per lookup: on XLA:CPU this beats a corner-packed
-``(N, 8)`` row gather, which lowers to a slow generic gather; measured in
-experiments/bench_visibility.py). Extra steps past a ray's exit add exactly zero, so
-results do not depend on ``chunk`` or ``block``.
+``chunk * D`` rays, a work queue (`_queue`):
+
+- *Empty-space skipping.* Each ray keeps only the steps of the plain march's lattice
+  (from its box entry) whose segments can meet `occupied_box`, the box outside which
+  the trilinear density is exactly zero (non-zero voxels' index range, one voxel of
+  trilinear support and half a voxel of margin). The kept steps are the plain
+  march's own, so results change by round-off only; a ray that misses the occupied
+  box is never marched and has ``V = 1`` exactly.
+- *Early termination.* A ray stops once its optical depth reaches ``tau_cutoff``
+  (default `TAU_CUTOFF`: ``-log`` of the dtype's unit round-off, 16.6 in float32,
+  36.7 in float64) and then counts as ``V = 0``: ``0 <= V_true - V < exp(-cutoff)``,
+  so each transfer coefficient moves by at most ``4π exp(-cutoff) max|Y_k|``
+  (the quadrature weights sum to 4π).
+- *Lane pool.* The queue, longest rays first, is marched on ``block`` lanes in a
+  ``while_loop`` of ``_UNROLL`` steps per iteration; once ``_REFILL_AT`` of the lanes
+  are done (finished or terminated), their results are written and they take the
+  next rays (a ``cond``), so the work follows each ray's actual, terminated length
+  rather than a block's longest ray. The done test falls on each ray's own step
+  count, and steps past a ray's end add exactly zero, so results are bitwise
+  independent of ``chunk`` and ``block``.
+
+Density comes from an edge-padded flat copy of the grid with int32 offsets (eight
+scalar gathers per lookup: on XLA:CPU this beats a corner-packed ``(N, 8)`` row
+gather, which lowers to a slow generic gather; measured in
+experiments/bench_visibility.py). The cutoff and the skip flag are traced (changing
+them does not recompile); the box is read with ``float`` only for the default step
+and the plain march's trip count, so both entry points run inside ``jax.jit`` with
+a traced volume (differentiating there needs a static ``max_steps``).
 
 **Differentiation.** The fast march is wrapped in a ``jax.custom_jvp`` whose tangent
-is the JVP of a plain fixed-trip ``fori_loop`` march of the same scheme (the padded
-array is built from ``volume.density`` inside the traced function), so forward and
-reverse mode work in the points and in the density. Reverse mode stores that fixed
-march's residuals: keep the point count modest when you take gradients.
+is the JVP of a plain fixed-trip ``fori_loop`` march of the same scheme over the
+whole box (the padded array is built from ``volume.density`` inside the traced
+function), so forward and reverse mode work in the points and in the density. Where
+the fast march terminated, ``tau = inf`` and ``dV = -V dtau = 0``: the derivative of
+the terminated primal (the true one is ``-V dtau`` with ``V < exp(-cutoff)``).
+Reverse mode stores the fixed march's residuals: keep the point count modest when
+you take gradients.
 
 **Defaults** (measured by `experiments/bench_visibility.py`, ``convergence``:
 ``sphere_cloud`` 64^3, 4 bands, 128 points uniform in the box, relative RMS of ``t``).
@@ -36,8 +59,9 @@ Against 4096 directions at the default step, Fibonacci rules of 64 / 128 / 256 /
 `DEFAULT_DIRECTIONS`, `DEFAULT_STEP_VOXELS`.
 
 **Lookup count** (the benchmark's unit): one trilinear density lookup per marched
-midpoint, ``Σ_rays ceil(len_inside_box / h)`` (`count_lookups`); block padding is not
-counted.
+midpoint: ``Σ_rays ceil(len_inside_box / h)`` for the plain march (`count_lookups`),
+the steps actually needed inside the occupied box up to the cutoff for the fast one
+(`march_lookups`); idle lane steps are not counted.
 
 **Dense grid.** `dense_grid_naive` marches from every node. `dense_grid_sweep` builds,
 for each direction, the optical depth at all nodes by sweeping node slices along the
