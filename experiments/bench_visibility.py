@@ -1,7 +1,8 @@
 """Benchmark: density lookups per second of the visibility march and the dense grids.
 
-Run:  python experiments/bench_visibility.py [--quick]
-Writes experiments/results/bench_visibility.json (atomically) and prints a table.
+Run:  python experiments/bench_visibility.py [--quick] [--only-new]
+Writes experiments/results/bench_visibility.json (``--only-new``:
+bench_visibility_thick.json) atomically and prints a table.
 
 Units. A *lookup* is one trilinear density evaluation (eight gathers and seven
 lerps). For `transfer_at` the count is ``Σ_rays ceil(len_inside_box / step)``
@@ -70,6 +71,8 @@ from shfit.scenes import PAPER_RESOLUTION, make_scene
 from shfit.sh import sphere_rule
 
 OUT = Path(__file__).resolve().parent / "results" / "bench_visibility.json"
+#: Where ``--only-new`` writes (so that it does not replace the full run's file).
+OUT_NEW = OUT.with_name("bench_visibility_thick.json")
 ROOT = Path(__file__).resolve().parents[1]
 #: The march before early termination and empty-space skipping.
 BASELINE_REV = "4d3d8cd"
@@ -296,11 +299,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small smoke run (< 1 minute)")
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--out", type=Path, default=None,
+                    help=f"default {OUT.name} ({OUT_NEW.name} with --only-new)")
     ap.add_argument("--baseline-rev", default=BASELINE_REV)
     ap.add_argument("--only-new", action="store_true",
                     help="only the thick-cloud and reference-render comparisons")
     args = ap.parse_args()
+    args.out = args.out or (OUT_NEW if args.only_new else OUT)
     q = args.quick
     base = load_baseline(args.baseline_rev)
     load0 = os.getloadavg()
