@@ -11,30 +11,43 @@ integral of ``T sigma_t`` over a segment of constant extinction,
 ``albedo/(4π) Σ_n w_n Σ_k l_k t_k(x_n) + T_far L_env(d)``: second order in ``h``, and with
 albedo 1 and ``L_s = L_env = 1`` the weights and ``T_far`` sum to one exactly.
 
-Where the time goes (two passes):
+Where the time goes. Every march shares the ray set-up: an occupancy grid of
+``BRICK^3``-voxel bricks (`Occupancy`, dilated by one brick, so it is conservative for
+trilinear lookups and for the coarse march) gives each ray the interval
+``[t_start, t_end]`` between its first and last occupied brick; outside it the density
+is exactly zero, so skipping it changes nothing. The fine march is a ``lax.while_loop``
+per fixed-size chunk of pixels (`DEFAULT_CHUNK`, padded) that stops when every ray in it
+has left its interval or its transmittance fell below `T_CUTOFF` (early termination).
+Then one of two paths shades the samples that matter (``w_n > 0``):
 
-1. *March* (jitted, fixed chunks of pixels). An occupancy grid of ``BRICK^3``-voxel
-   bricks (`Occupancy`, dilated by one brick, so it is conservative for trilinear
-   lookups and for the coarse march) gives each ray the interval ``[t_start, t_end]``
-   between its first and last occupied brick; outside it the density is exactly zero,
-   so skipping it changes nothing. The fine march is a ``lax.while_loop`` per chunk that
-   stops when every ray in it has left its interval or its transmittance fell below
-   `T_CUTOFF` (early termination). It records, per ray, the samples that matter
-   (``w_n > 0``): their step index and weight.
-2. *Shade*. The recorded samples of the whole image are packed and the transfer field is
-   evaluated on them in fixed-size padded chunks (`DEFAULT_FIELD_CHUNK`), so an
-   expensive field (`shfit.fields.Exact`) runs only where density is non-zero and light
-   still reaches the eye. The result is a per-pixel *transfer image*
-   ``P_k = 1/(4π) Σ_n w_n t_k(x_n)`` (`TransferImages`); the image is
-   ``albedo * P @ l + T_far L_env(d)`` (`relight`): relighting a fixed view is one
-   matrix product.
+- *Fused, one pass* (the default for fields whose ``eval`` traces: `DenseGrid`,
+  `shfit.fit.GlobalPoly`, `shfit.fit.LocalPoly`). At each step with any ``w_n > 0`` in
+  the chunk the field is evaluated at the chunk's sample points inside the loop and
+  ``w_n t(x_n) · l`` is accumulated straight into RGB (or ``w_n t(x_n)`` into the
+  transfer image when `transfer_images` asks). The light is folded into the field
+  first where the field is linear in its values (a dense grid of ``K`` channels becomes
+  one of 3; a polynomial's coefficients ``(m, K) @ (K, 3)``), and a global polynomial
+  is restricted to each ray once per chunk (a degree-``D`` polynomial in ``t``, held as
+  ``D + 1`` Chebyshev coefficients), so a step costs a Clenshaw sum of ``D`` terms.
+  `bare_march` is this loop with no field (the floor every method pays).
+- *Two passes* (`shfit.fields.Exact`, `shfit.fit.MLS`, the reference, or
+  ``fused=False``). Pass 1 records each ray's samples with ``w_n > 0`` (step index and
+  weight); pass 2 packs those of the whole image on the host and evaluates the field on
+  them in fixed-size padded chunks (`DEFAULT_FIELD_CHUNK`), so an expensive field runs
+  only where density is non-zero and light still reaches the eye.
+
+Both give a per-pixel *transfer image* ``P_k = 1/(4π) Σ_n w_n t_k(x_n)``
+(`TransferImages`), and the image is ``albedo * P @ l + T_far L_env(d)`` (`relight`):
+relighting a fixed view is one matrix product. The fused RGB render and the two-pass
+one agree to round-off (the tests check dense, global and local fields).
 
 Early termination drops the rest of a ray once ``T < T_CUTOFF``: the image is then low by
 at most ``T_CUTOFF`` times the largest in-scattered radiance, and ``T_far`` is the
 transmittance at that point (at most ``T_CUTOFF``) rather than the true, smaller one.
 
 Results do not depend on the chunk sizes (each ray's samples depend only on the ray and
-the occupancy grid). The *differentiable* path (`render_image(..., differentiable=True)`,
+the occupancy grid; the fused path to float32 round-off, as XLA vectorises each chunk
+shape its own way). The *differentiable* path (`render_image(..., differentiable=True)`,
 taken automatically when the density is a tracer) marches every ray over the same
 samples with a ``lax.scan`` (reverse-mode differentiable) and shades them all; it agrees
 with the packed path to round-off. Gradients flow to the density (through the camera
@@ -58,7 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .fields import Exact, TransferField
+from .fields import DenseGrid, Exact, TransferField
 from .lighting import Environment, cell_radiance, project_sh, sh_radiance
 from .sh import sphere_rule
 from .volume import Volume, is_concrete, ray_box, sample_density
@@ -299,7 +312,7 @@ def _march_chunk(volume, o, d, t_start, t_end, h, max_steps, record):
     def body(state):
         n, tau, w_buf, i_buf, count = state
         x, seg = _sample(o, d, t_start, t_end, n.astype(dt), h)
-        sig = volume.sigma_scale * sample_density(volume, x)
+        sig = _sigma_at(volume, x)
         on = active(n, tau)
         od = jnp.where(on, sig * seg, 0.0)
         w = jnp.exp(-tau) * -jnp.expm1(-od)
@@ -386,6 +399,296 @@ def _march_all(volume, rays: _Rays, h, chunk, record):
 
 
 # --------------------------------------------------------------------------------------
+# Fused one-pass march (cheap, traceable fields) and the bare march
+
+
+def _lookup(grid, bbox_min, bbox_max, points):
+    """`shfit.volume.trilinear` (cell-centred, clamped to the edge values inside the
+    box, zero outside) of ``grid (nx, ny, nz, *R)`` at ``points (C, 3)``: ``(C, *R)``,
+    with the same arithmetic in the same order, but the eight corners read by one gather
+    from the flattened grid. Inside a ``while_loop`` body XLA:CPU fuses this gather into
+    its consumer, where the eight 3-D gathers of `trilinear` become eight separate
+    kernels as soon as the lookup has two consumers (measured 4-6x slower per step).
+    """
+    nx, ny, nz = grid.shape[:3]
+    R = grid.shape[3:]
+    shape = jnp.asarray(grid.shape[:3])
+    vs = (bbox_max - bbox_min) / shape.astype(points.dtype)
+    u = (points - bbox_min) / vs - 0.5
+    u = jnp.clip(u, 0.0, (shape - 1).astype(u.dtype))
+    i0f = jnp.floor(u)
+    f = u - i0f
+    i0 = i0f.astype(jnp.int32)
+    stride = jnp.where(i0 < shape - 1, jnp.asarray([ny * nz, nz, 1], jnp.int32), 0)
+    base = i0[:, 0] * (ny * nz) + i0[:, 1] * nz + i0[:, 2]
+    sx, sy, sz = stride[:, 0], stride[:, 1], stride[:, 2]
+    idx = jnp.stack([base, base + sx, base + sy, base + sx + sy,
+                     base + sz, base + sx + sz, base + sy + sz, base + sx + sy + sz], -1)
+    g = grid.reshape((nx * ny * nz,) + R)[idx]  # (C, 8, *R)
+
+    def w(a):
+        return a.reshape(a.shape + (1,) * len(R))
+
+    fx, fy, fz = w(f[:, 0]), w(f[:, 1]), w(f[:, 2])
+    c00 = g[:, 0] * (1 - fx) + g[:, 1] * fx
+    c10 = g[:, 2] * (1 - fx) + g[:, 3] * fx
+    c01 = g[:, 4] * (1 - fx) + g[:, 5] * fx
+    c11 = g[:, 6] * (1 - fx) + g[:, 7] * fx
+    val = (c00 * (1 - fy) + c10 * fy) * (1 - fz) + (c01 * (1 - fy) + c11 * fy) * fz
+    inside = jnp.all((points >= bbox_min) & (points <= bbox_max), axis=-1)
+    return jnp.where(w(inside), val, jnp.zeros((), val.dtype))
+
+
+def _sigma_at(volume, x):
+    """Extinction at the march's sample points ``x (C, 3)``, materialised once (the
+    barrier keeps XLA from re-running the lookup inside each of its consumers)."""
+    rho = _lookup(volume.density, volume.bbox_min, volume.bbox_max, x)
+    return volume.sigma_scale * jax.lax.optimization_barrier(rho)
+
+
+class _Shader(eqx.Module):
+    """Per-sample values ``(C, R)`` of a transfer field inside the fused march.
+
+    ``prepare(o, d, t_start, t_end)`` runs once per chunk of rays (``(C, 3)``, ``(C,)``)
+    and returns a PyTree the loop carries unchanged; ``__call__(ctx, x, t)`` gives the
+    values at the chunk's current sample midpoints ``x (C, 3)`` (ray parameter
+    ``t (C,)``). ``R`` is 3 (the field already contracted with the light, RGB) or ``K``
+    (transfer images).
+    """
+
+    def prepare(self, o, d, t_start, t_end):
+        return None
+
+    def __call__(self, ctx, x, t):
+        raise NotImplementedError
+
+
+class _EvalShader(_Shader):
+    """Any traceable field: ``field.eval(x)``, then ``@ light`` when a light is given
+    (``(C, K) @ (K, 3)``)."""
+
+    field: Any
+    light: Any  # (K, 3) or None
+
+    def __call__(self, ctx, x, t):
+        v = jnp.asarray(self.field.eval(x), x.dtype)
+        return v if self.light is None else v @ self.light
+
+
+class _GridShader(_Shader):
+    """`DenseGrid` lookups (`_lookup`); in RGB mode the grid is contracted with the
+    light beforehand (``(gx, gy, gz, 3)``, so each step reads 3 channels, not K)."""
+
+    values: Array  # (gx, gy, gz, R)
+    bbox_min: Array
+    bbox_max: Array
+
+    def __call__(self, ctx, x, t):
+        return _lookup(self.values, self.bbox_min, self.bbox_max, x)
+
+
+def _poly_eval(u, coeffs, degree, basis):
+    """``(poly_basis(u.T, degree, basis) @ coeffs).T`` (`shfit.fit`) at ``u (3, P)``
+    (points last), ``coeffs (m, R)``: ``(R, P)``, by nested contraction over the axes
+    (one matmul over z, then unrolled sums over y and x) instead of the ``m`` gathered
+    basis columns; equal to round-off (checked against `GlobalPoly.eval` in the
+    tests)."""
+    from .fit import poly_exponents
+
+    D1 = degree + 1
+    cols = [jnp.ones_like(u), u][:D1]
+    for k in range(1, degree):  # the recurrence of `shfit.fit.poly_basis`
+        if basis == "legendre":
+            cols.append(((2 * k + 1) * u * cols[k] - k * cols[k - 1]) / (k + 1))
+        else:
+            cols.append(cols[k] * u)
+    T = jnp.stack(cols, 1)  # (3, D1, P)
+    if basis == "legendre":
+        T = T * jnp.asarray(np.sqrt(2 * np.arange(D1) + 1.0), u.dtype)[:, None]
+    ex = poly_exponents(degree)
+    R = coeffs.shape[-1]
+    cd = jnp.zeros((D1, D1, R, D1), coeffs.dtype).at[ex[:, 0], ex[:, 1], :, ex[:, 2]].set(
+        coeffs)
+    q = (cd.reshape(D1 * D1 * R, D1) @ T[2]).reshape(D1, D1, R, -1)  # sum over z
+    # the sums over y and x unrolled (XLA:CPU's reduce over a middle axis is slow)
+    q = sum(q[:, b] * T[1, b] for b in range(D1))  # (D1, R, P)
+    return sum(q[a] * T[0, a] for a in range(D1))  # (R, P)
+
+
+#: Per ray, a global polynomial of total degree D restricted to the ray's line is a
+#: polynomial of degree D in t: it is interpolated exactly (up to round-off) at D + 1
+#: Chebyshev nodes of the ray's interval once per chunk, and each step costs a Clenshaw
+#: sum of D terms per channel instead of the m = C(D+3, 3) basis products.
+class _LineShader(_Shader):
+    coeffs: Array  # (m, R), the light already applied in RGB mode
+    centre: Array
+    half: Array
+    degree: int = eqx.field(static=True)
+    basis: str = eqx.field(static=True)
+
+    def prepare(self, o, d, t_start, t_end):
+        N = self.degree + 1
+        j = np.arange(N) + 0.5
+        nodes = np.cos(np.pi * j / N)  # (N,)
+        cheb = (2.0 / N) * np.cos(np.pi * np.arange(N)[:, None] * j[None, :] / N)
+        cheb[0] *= 0.5  # (N coefficients, N nodes)
+        mid = 0.5 * (t_start + t_end)
+        rad = 0.5 * (t_end - t_start)
+        rad = jnp.where(rad > 0, rad, 1.0)  # empty intervals: never shaded
+        tn = mid + rad * jnp.asarray(nodes, o.dtype)[:, None]  # (N, C), node-major
+        x = o.T[:, None, :] + tn[None] * d.T[:, None, :]  # (3, N, C)
+        u = ((x - self.centre[:, None, None]) / self.half[:, None, None]).reshape(3, -1)
+        v = _poly_eval(u, self.coeffs, self.degree, self.basis)
+        v = v.reshape(-1, N, o.shape[0])  # (R, N, C)
+        a = jnp.stack([sum(float(cheb[k, j]) * v[:, j] for j in range(N))
+                       for k in range(N)])  # (N, R, C)
+        return mid, 1.0 / rad, a
+
+    def __call__(self, ctx, x, t):
+        mid, inv_rad, a = ctx
+        s = jnp.clip((t - mid) * inv_rad, -1.0, 1.0)
+        b1 = jnp.zeros_like(a[0])
+        b2 = b1
+        for k in range(a.shape[0] - 1, 0, -1):  # Clenshaw: b_k = a_k + 2 s b_{k+1} - b_{k+2}
+            b1, b2 = a[k] + 2.0 * s * b1 - b2, b1
+        return (a[0] + s * b1 - b2).T
+
+
+#: What a field's ``eval`` raises when it needs concrete values under jit.
+_TRACE_ERRORS = (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError,
+                 jax.errors.TracerIntegerConversionError,
+                 jax.errors.TracerArrayConversionError)
+
+
+def _two_pass_by_default(field) -> bool:
+    """Fields that trace but cost more in-line than packed: `shfit.fit.MLS` searches all
+    its samples per query, and the fused loop evaluates every lane of a chunk at every
+    step, not only the samples with ``w > 0`` (measured 3x slower fused at 64x64)."""
+    from .fit import MLS
+
+    return isinstance(field, MLS)
+
+
+def _traceable(field, dtype) -> bool:
+    """Whether ``field.eval`` traces under jit (so it can run inside the fused march)."""
+    if isinstance(field, Exact):
+        return False
+    try:
+        jax.eval_shape(field.eval, jax.ShapeDtypeStruct((8, 3), dtype))
+    except _TRACE_ERRORS:
+        return False
+    return True
+
+
+def _contract(field, light):
+    """The same field with its values contracted with ``light (K, 3)`` (so it returns
+    RGB ``t(x) @ l`` directly), for the fitted fields whose values enter linearly;
+    ``None`` when the type is not one of them."""
+    import dataclasses
+
+    from . import fit
+
+    def c(a):
+        return jnp.einsum("...k,kc->...c", a, light.astype(a.dtype))
+
+    K = light.shape[0]
+    try:
+        if isinstance(field, fit.MLS) and field.value_shape == (K,):
+            return dataclasses.replace(field, values=c(field.values), value_shape=(3,))
+        if isinstance(field, fit.LocalPoly) and field.value_shape == (K,):
+            bg = field.background
+            bg = dataclasses.replace(bg, coeffs=c(bg.coeffs), value_shape=(3,))
+            return dataclasses.replace(field, coeffs=c(field.coeffs), background=bg,
+                                       value_shape=(3,))
+    except (TypeError, ValueError):  # fit.py's fields changed shape: use the generic path
+        return None
+    return None
+
+
+def _make_shader(field, light) -> _Shader:
+    """The fused march's shader for ``field``; ``light (K, 3)`` or ``None`` (transfer
+    images, ``R = K``)."""
+    from . import fit
+
+    if isinstance(field, DenseGrid):
+        v = field.values
+        if light is not None:
+            v = jnp.einsum("...k,kc->...c", v, light.astype(v.dtype))
+        return _GridShader(v, field.bbox_min, field.bbox_max)
+    if isinstance(field, fit.GlobalPoly) and field.value_shape == (field.bands ** 2,):
+        co = field.coeffs if light is None else field.coeffs @ light.astype(field.coeffs.dtype)
+        return _LineShader(co, field.centre, field.half, field.degree, field.basis)
+    if light is not None:
+        g = _contract(field, light)
+        if g is not None:
+            return _EvalShader(g, None)
+    return _EvalShader(field, light)
+
+
+@eqx.filter_jit
+def _march_fused(volume, shader, o, d, t_start, t_end, h, max_steps, channels):
+    """Fused march of one chunk of rays ``(C, 3)``: a while_loop with early termination
+    (the loop of `_march_chunk`) that shades each sample as it goes.
+
+    Returns ``tau (C,)``, ``acc (C, channels)`` ``= Σ_n w_n shader(x_n)`` (zeros when
+    ``shader`` is None: the bare march) and ``count (C,)``, the samples with ``w_n > 0``.
+    ``max_steps`` is traced (one compile serves every volume resolution).
+    """
+    C = o.shape[0]
+    dt = o.dtype
+    n_ray = jnp.ceil((t_end - t_start) / h).astype(jnp.int32)
+    cut = jnp.asarray(-math.log(T_CUTOFF), dt)
+    ctx = None if shader is None else shader.prepare(o, d, t_start, t_end)
+
+    def active(n, tau):
+        return (n < n_ray) & (tau <= cut)
+
+    def cond(state):
+        n, tau = state[0], state[1]
+        return (n < max_steps) & jnp.any(active(n, tau))
+
+    def body(state):
+        n, tau, acc, count = state
+        t0 = t_start + n.astype(dt) * h
+        seg = jnp.clip(t_end - t0, 0.0, h)
+        t = t0 + 0.5 * seg
+        x = o + t[:, None] * d
+        sig = _sigma_at(volume, x)
+        od = jnp.where(active(n, tau), sig * seg, 0.0)
+        if shader is not None:  # the bare march needs only tau
+            w = jnp.exp(-tau) * -jnp.expm1(-od)
+            keep = w > 0
+            # steps where no ray of the chunk has a sample with w > 0 skip the field
+            vals = jax.lax.cond(jnp.any(keep), lambda: shader(ctx, x, t).astype(dt),
+                                lambda: jnp.zeros((C, channels), dt))
+            acc = acc + jnp.where(keep[:, None], w[:, None] * vals, 0.0)
+            count = count + keep.astype(jnp.int32)
+        return n + 1, tau + od, acc, count
+
+    state = (jnp.asarray(0, jnp.int32), jnp.zeros((C,), dt), jnp.zeros((C, channels), dt),
+             jnp.zeros((C,), jnp.int32))
+    _, tau, acc, count = jax.lax.while_loop(cond, body, state)
+    return tau, acc, count
+
+
+def _fused_all(volume, rays: _Rays, h, chunk, shader, channels):
+    """The fused march over all chunks: ``tau (n_pix,)``, ``acc (n_pix, channels)``
+    (device arrays) and the number of shaded samples."""
+    dt = rays.o.dtype
+    h_arr = jnp.asarray(h, dt)
+    max_steps = jnp.asarray(rays.max_steps, jnp.int32)
+    n_chunks = rays.o.shape[0] // chunk
+    shaped = [a.reshape((n_chunks, chunk) + a.shape[1:])
+              for a in (rays.o, rays.d, rays.t_start, rays.t_end)]
+    outs = [_march_fused(volume, shader, *(a[c] for a in shaped), h_arr, max_steps, channels)
+            for c in range(n_chunks)]
+    tau = jnp.concatenate([t for t, _, _ in outs])[: rays.n_pix]
+    acc = jnp.concatenate([a for _, a, _ in outs])[: rays.n_pix]
+    count = sum(int(jnp.sum(c)) for _, _, c in outs)
+    return tau, acc, count
+
+
+# --------------------------------------------------------------------------------------
 # Pass 2: shade packed samples
 
 
@@ -405,8 +708,7 @@ def _field_evaluator(field):
         if state["jit"]:
             try:
                 return _eval_jit(field, p)
-            except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError,
-                    jax.errors.TracerIntegerConversionError):
+            except _TRACE_ERRORS:
                 state["jit"] = False
         return field.eval(p)
 
@@ -559,8 +861,10 @@ def _background(background, light, light_sh, dirs):
 
 
 @eqx.filter_jit
-def _compose(images, l, bg):
-    bgr = _background_radiance(bg, l, images.dirs)
+def _compose(images, l, bg, light_sh=None):
+    """``albedo * (transfer @ l) + T_far L_bg(d)``; ``light_sh`` is the SH light of a
+    ``"sh"`` background (default ``l``)."""
+    bgr = _background_radiance(bg, l if light_sh is None else light_sh, images.dirs)
     return images.albedo * (images.transfer @ l) + images.t_far[..., None] * bgr
 
 
@@ -574,23 +878,61 @@ def _check_field(field):
 def transfer_images(volume: Volume, field: TransferField, camera: Camera, *,
                     step: float | None = None, chunk: int = DEFAULT_CHUNK,
                     field_chunk: int = DEFAULT_FIELD_CHUNK,
-                    occupancy: Occupancy | None = None) -> TransferImages:
-    """Render a view once into per-pixel transfer images (pass 1 + pass 2).
+                    occupancy: Occupancy | None = None,
+                    fused: bool | None = None) -> TransferImages:
+    """Render a view once into per-pixel transfer images.
 
     Args:
         volume: the medium (concrete density).
         field: any `TransferField` (``eval (n, 3) -> (n, K)``).
         camera: the view.
         step: camera-ray step in world units (default `DEFAULT_STEP_VOXELS` voxels).
-        chunk: pixels per march chunk; field_chunk: samples per field evaluation.
+        chunk: pixels per march chunk; field_chunk: samples per field evaluation (the
+            two-pass path only).
         occupancy: empty-space skipping grid (default: `build_occupancy(volume)`).
+        fused: ``True``: one pass, the field evaluated inside the march (needs a
+            traceable ``field.eval``); ``False``: march, then shade the packed samples;
+            ``None`` (default): fused whenever the field traces, except `Exact` (does
+            not trace) and `shfit.fit.MLS` (traces, but costs more in-line).
 
     Returns:
         `TransferImages` with ``transfer (H, W, K)``.
     """
     K = _check_field(field) ** 2
+    if _use_fused(field, fused, volume.density.dtype):
+        return _transfer_images_fused(volume, field, None, K, camera, step=step,
+                                      chunk=chunk, occupancy=occupancy)
     return _transfer_images(volume, _field_evaluator(field), K, camera, step=step,
                             chunk=chunk, field_chunk=field_chunk, occupancy=occupancy)
+
+
+def _use_fused(field, fused, dtype) -> bool:
+    if fused is None:
+        return not _two_pass_by_default(field) and _traceable(field, dtype)
+    if not isinstance(fused, bool | np.bool_):
+        raise ValueError(f"fused={fused!r}: expected True, False or None (automatic)")
+    if fused and not _traceable(field, dtype):
+        raise ValueError(f"fused=True: field={type(field).__name__} does not trace under"
+                         " jit (its eval needs concrete values); use fused=False")
+    return bool(fused)
+
+
+def _transfer_images_fused(volume, field, light, K, camera, *, step, chunk, occupancy):
+    """One-pass `TransferImages` (``light is None``: ``transfer (H, W, K)``) or, with
+    ``light (K, 3)``, the same structure holding RGB ``Σ w t·l / 4π`` (``(H, W, 3)``)."""
+    if not is_concrete(volume.density):
+        raise ValueError("transfer_images needs a concrete density; use"
+                         " render_image(..., differentiable=True) under jit/grad")
+    chunk = _check_chunk("chunk", chunk, camera.width * camera.height)
+    h = _default_step(volume, step)
+    rays = _setup_rays(volume, camera, h, occupancy, chunk)
+    channels = K if light is None else 3
+    tau, acc, count = _fused_all(volume, rays, h, chunk, _make_shader(field, light),
+                                 channels)
+    H, W = camera.height, camera.width
+    return TransferImages((acc / _FOUR_PI).reshape(H, W, channels),
+                          jnp.exp(-tau).reshape(H, W),
+                          rays.d[: rays.n_pix].reshape(H, W, 3), volume.albedo_rgb, count)
 
 
 def _transfer_images(volume, fn, channels, camera, *, step, chunk, field_chunk, occupancy):
@@ -634,7 +976,8 @@ def render_image(volume: Volume, field: TransferField, light, camera: Camera, *,
                  background: Environment | str | None = "light", step: float | None = None,
                  chunk: int = DEFAULT_CHUNK, field_chunk: int = DEFAULT_FIELD_CHUNK,
                  occupancy: Occupancy | None = None,
-                 differentiable: bool | None = None) -> Float[Array, "H W 3"]:
+                 differentiable: bool | None = None,
+                 fused: bool | None = None) -> Float[Array, "H W 3"]:
     """Single-scatter image of ``volume`` lit by ``light`` through a transfer field.
 
     Args:
@@ -653,6 +996,13 @@ def render_image(volume: Volume, field: TransferField, light, camera: Camera, *,
         differentiable: march every sample with ``lax.scan`` and shade them all (slower;
             reverse-mode differentiable in ``volume.density``, ``light`` and the
             background). Default: True when the density is a tracer.
+        fused: (not differentiable) ``True``: one jitted pass that evaluates the field at
+            each sample inside the march and accumulates ``w_n t(x_n) · l`` straight
+            into RGB (needs a traceable ``field.eval``); ``False``: the two-pass path
+            (march and record, then shade the packed samples: the right one for a field
+            as costly as `Exact`, which only runs where ``w_n > 0``). ``None``
+            (default): fused whenever ``field.eval`` traces under jit, except for
+            `shfit.fit.MLS` (its per-query neighbour search costs more in-line).
 
     Returns:
         ``(H, W, 3)`` linear HDR radiance in the volume's dtype.
@@ -663,11 +1013,17 @@ def render_image(volume: Volume, field: TransferField, light, camera: Camera, *,
     if differentiable is None:
         differentiable = not is_concrete(volume.density)
     if not differentiable:
-        ti = transfer_images(volume, field, camera, step=step, chunk=chunk,
-                             field_chunk=field_chunk, occupancy=occupancy)
         if isinstance(background, str) and background == "light" \
                 and isinstance(light, Environment):
             background = light
+        if _use_fused(field, fused, dt):
+            ti = _transfer_images_fused(volume, field, l, bands * bands, camera, step=step,
+                                        chunk=chunk, occupancy=occupancy)
+            eye = jnp.eye(3, dtype=dt)  # the channels are RGB already
+            return _compose(ti, eye, _resolve_background(background, light, l), l)
+        ti = _transfer_images(volume, _field_evaluator(field), bands * bands, camera,
+                              step=step, chunk=chunk, field_chunk=field_chunk,
+                              occupancy=occupancy)
         return relight(ti, l, background=background)
     chunk = _check_chunk("chunk", chunk)
     field_chunk = _check_chunk("field_chunk", field_chunk)
@@ -694,15 +1050,16 @@ def bare_march(volume: Volume, camera: Camera, *, step: float | None = None,
                ) -> Float[Array, "H W"]:
     """Camera rays through the density only (no lighting): ``T_far (H, W)``.
 
-    The timing floor every method pays (same intervals, step and early termination as
-    pass 1, without recording samples). The background image is
+    The timing floor every method pays: the fused march (`render_image`'s default for
+    traceable fields) with no shader, so the same code, intervals, step and early
+    termination, and only the field evaluation left out. The background image is
     ``T_far[..., None] * env.radiance(dirs)``.
     """
     chunk = _check_chunk("chunk", chunk, camera.width * camera.height)
     h = _default_step(volume, step)
     rays = _setup_rays(volume, camera, h, occupancy, chunk)
-    tau, _ = _march_all(volume, rays, h, chunk, record=False)
-    return jnp.asarray(np.exp(-tau).reshape(camera.height, camera.width))
+    tau, _, _ = _fused_all(volume, rays, h, chunk, None, 0)
+    return jnp.exp(-tau).reshape(camera.height, camera.width)
 
 
 def render_reference_images(volume: Volume, env: Environment, camera: Camera, *,

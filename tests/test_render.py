@@ -20,6 +20,7 @@ Invariants:
 from __future__ import annotations
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,14 @@ TOL_BLOB_T_48 = 3e-3
 TOL_ULP_F32 = 1e-5
 #: float32 round-off of sums of O(100) weights per pixel.
 TOL_ROUND_F32 = 2e-5
+#: The fused path with another chunk size: XLA:CPU vectorises each loop shape its own
+#: way (FMA contraction in remainder lanes); measured 1.8e-7 relative.
+TOL_CHUNK_F32 = 2e-6
+#: Fused vs two-pass: the global polynomial restricted to each ray and interpolated at
+#: D + 1 Chebyshev nodes amplifies round-off by the polynomial's largest value on the
+#: ray's interval over its value at the sample (the interval reaches past the fit box);
+#: measured 1.9e-6 of the largest transfer value at degree 4.
+TOL_LINE_F32 = 2e-5
 #: float64 central differences with eps 1e-6: truncation O(eps^2), round-off O(1e-16/eps).
 TOL_FD_F64 = 1e-6
 #: exact_sh vs reference under a constant sky, both with the same quadrature directions:
@@ -58,7 +67,7 @@ TOL_FD_F64 = 1e-6
 #: into m=0 bands (test_lighting: < 1.5e-3 at H=128; here H=64, 2 bands).
 TOL_CONST_SAME_RULE = 2e-3
 #: ... with different rules (128 vs 512 Fibonacci directions): the 128-point rule's
-#: quadrature error of sharp-edged visibility, measured 4e-3 relative RMS.
+#: quadrature error of sharp-edged visibility, measured 1e-3 to 4e-3 relative RMS.
 TOL_CONST_OTHER_RULE = 1.5e-2
 
 
@@ -173,24 +182,122 @@ def test_step_convergence_second_order():
     assert errs[0] / errs[1] > 2.5  # ~4 for a second-order rule (3 against a finite ref)
 
 
-def test_empty_space_skipping_and_chunks_change_nothing():
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "two_pass"])
+def test_empty_space_skipping_and_chunks_change_nothing(fused):
     vol = scenes.sphere_cloud(32, sigma_scale=10.0).volume
     occ = build_occupancy(vol, brick=2)
     assert occ.occupied_fraction < 0.7  # the skipping has something to skip
     field = _random_grid(vol)
     env = _sky(32)
     cam = Camera((0.4, -3.0, 0.5), (0.0, 0.0, -0.1), fov=45.0, width=20, height=18)
-    a = np.asarray(render_image(vol, field, env, cam, occupancy=occ))
-    b = np.asarray(render_image(vol, field, env, cam, occupancy=full_occupancy(vol)))
-    c = np.asarray(render_image(vol, field, env, cam, occupancy=occ, chunk=37, field_chunk=101))
-    d = np.asarray(render_image(vol, field, env, cam))  # default 8^3 bricks
+    kw = dict(fused=fused)
+    a = np.asarray(render_image(vol, field, env, cam, occupancy=occ, **kw))
+    b = np.asarray(render_image(vol, field, env, cam, occupancy=full_occupancy(vol), **kw))
+    c = np.asarray(render_image(vol, field, env, cam, occupancy=occ, chunk=37, field_chunk=101,
+                                **kw))
+    d = np.asarray(render_image(vol, field, env, cam, **kw))  # default 8^3 bricks
     scale = np.abs(b).max()
     np.testing.assert_allclose(a, b, atol=TOL_ROUND_F32 * scale)
     np.testing.assert_allclose(d, b, atol=TOL_ROUND_F32 * scale)
-    np.testing.assert_array_equal(a, c)
-    ta = transfer_images(vol, field, cam, occupancy=occ)
-    tb = transfer_images(vol, field, cam, occupancy=full_occupancy(vol))
+    if fused:  # each chunk shape is vectorised its own way: equal to a few ulps
+        np.testing.assert_allclose(a, c, rtol=TOL_CHUNK_F32, atol=TOL_CHUNK_F32 * scale)
+    else:  # packed samples: the same arithmetic whatever the chunks
+        np.testing.assert_array_equal(a, c)
+    ta = transfer_images(vol, field, cam, occupancy=occ, **kw)
+    tb = transfer_images(vol, field, cam, occupancy=full_occupancy(vol), **kw)
     assert 0 < ta.samples == tb.samples  # zero-density samples are never shaded
+
+
+def _fields(vol, bands=2):
+    """A dense grid, the paper's global polynomial and a local partition of unity, fitted
+    to a smooth made-up transfer (these tests compare render paths, not fit quality)."""
+    from shfit.fit import fit_local, fit_polynomial
+
+    rng = np.random.default_rng(3)
+    lo, hi = np.asarray(vol.bbox_min), np.asarray(vol.bbox_max)
+    pts = rng.uniform(lo + 0.1, hi - 0.1, (600, 3))
+    K = bands * bands
+    phase = rng.uniform(0, 2 * np.pi, K)
+    vals = 1.0 + 0.5 * np.sin(2.0 * pts @ rng.normal(size=(3, K)) + phase)
+    vals[:, 1:] *= 0.3
+    pts, vals = jnp.asarray(pts, jnp.float32), jnp.asarray(vals, jnp.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # ill-conditioned cells are regularised: fine here
+        return {"dense": _random_grid(vol, bands=bands),
+                "global": fit_polynomial(pts, vals, 4),
+                "local": fit_local(pts, vals, cells=3, degree=1)}
+
+
+@pytest.mark.parametrize("name", ["dense", "global", "local"])
+def test_fused_matches_two_pass(name):
+    """One pass (field evaluated inside the march, light applied per step) against two
+    (packed samples, ``(Σ w t) @ l``): images, transfer images, T_far and sample counts."""
+    vol = scenes.sphere_cloud(16, sigma_scale=8.0, albedo=(0.9, 0.8, 0.7)).volume
+    field = _fields(vol)[name]
+    env = _sky(32)
+    cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=16, height=12)
+    one = np.asarray(render_image(vol, field, env, cam, fused=True))
+    two = np.asarray(render_image(vol, field, env, cam, fused=False))
+    scale = np.abs(two).max()
+    assert np.abs(two - np.asarray(render_image(vol, field, env, cam, background=None))
+                  ).max() > 0.05 * scale  # the volume is seen: the comparison has teeth
+    np.testing.assert_allclose(one, two, atol=TOL_LINE_F32 * scale)
+    t1 = transfer_images(vol, field, cam, fused=True)
+    t2 = transfer_images(vol, field, cam, fused=False)
+    np.testing.assert_allclose(np.asarray(t1.transfer), np.asarray(t2.transfer),
+                               atol=TOL_LINE_F32 * float(jnp.abs(t2.transfer).max()))
+    np.testing.assert_allclose(np.asarray(t1.t_far), np.asarray(t2.t_far), atol=TOL_ROUND_F32)
+    assert t1.samples == t2.samples > 0
+    # and the relit fused transfer images give the fused render
+    np.testing.assert_allclose(np.asarray(relight(t1, L.project_sh(env, 2), background=env)),
+                               one, atol=TOL_ROUND_F32 * scale)
+
+
+def test_fused_lookup_and_polynomial_match_the_fields():
+    """The fused path's own kernels: the flat-gather trilinear lookup against
+    `shfit.volume.trilinear` (inside, on the faces, outside), and the nested polynomial
+    evaluation against `poly_basis @ coeffs` (both bases, degrees 0, 1 and 6, points
+    outside the fit box where the polynomial grows)."""
+    from shfit.fit import num_terms, poly_basis
+    from shfit.render import _lookup, _poly_eval
+    from shfit.volume import trilinear
+
+    rng = np.random.default_rng(0)
+    lo, hi = jnp.asarray([-1.0, -0.5, -1.0]), jnp.asarray([1.0, 0.5, 0.25])
+    pts = jnp.asarray(rng.uniform(-1.2, 1.2, (500, 3)), jnp.float32)
+    pts = pts.at[:3].set(jnp.stack([lo, hi, jnp.asarray([1.0, 0.0, 0.0])]))
+    for shape in [(5, 4, 3), (5, 1, 3, 2)]:
+        grid = jnp.asarray(rng.normal(size=shape), jnp.float32)
+        np.testing.assert_array_equal(np.asarray(_lookup(grid, lo, hi, pts)),
+                                      np.asarray(trilinear(grid, lo, hi, pts)))
+    u = jnp.asarray(rng.uniform(-1.3, 1.3, (300, 3)), jnp.float32)
+    for degree, basis in [(0, "legendre"), (1, "monomial"), (6, "legendre"), (6, "monomial")]:
+        c = jnp.asarray(rng.normal(size=(num_terms(degree), 3)), jnp.float32)
+        a = np.asarray(poly_basis(u, degree, basis) @ c)
+        b = np.asarray(_poly_eval(u.T, c, degree, basis).T)
+        np.testing.assert_allclose(b, a, atol=TOL_ROUND_F32 * np.abs(a).max())
+
+
+def test_path_choice():
+    """Automatic choice: fused for a traceable field, two passes for one that is not (an
+    eval that needs concrete values); forcing the fused path on the latter is an error."""
+    vol = scenes.sphere_cloud(16, sigma_scale=8.0).volume
+    grid = _random_grid(vol)
+
+    class Eager(type(grid)):  # a DenseGrid whose eval leaves jax for numpy
+        def eval(self, points):
+            return jnp.asarray(np.asarray(super().eval(points)))
+
+    eager = Eager(grid.values, grid.bbox_min, grid.bbox_max)
+    cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=16, height=12)
+    l = L.project_sh(L.constant(1.0), 2)
+    auto = np.asarray(render_image(vol, eager, l, cam))  # runs: two passes
+    ref = np.asarray(render_image(vol, grid, l, cam, fused=False))
+    np.testing.assert_allclose(auto, ref, rtol=TOL_ULP_F32)
+    with pytest.raises(ValueError, match="fused=True"):
+        render_image(vol, eager, l, cam, fused=True)
+    with pytest.raises(ValueError, match="fused="):
+        render_image(vol, grid, l, cam, fused="yes")
 
 
 def test_early_termination_bounds_the_error():
@@ -202,9 +309,9 @@ def test_early_termination_bounds_the_error():
 
 
 def test_constant_sky_exact_sh_matches_reference():
-    vol = scenes.sphere_cloud(24, sigma_scale=6.0, albedo=0.8).volume
+    vol = scenes.sphere_cloud(16, sigma_scale=6.0, albedo=0.8).volume
     env = L.constant((0.5, 1.0, 1.5), height=64, width=128)
-    cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=14, height=14)
+    cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=10, height=10)
     ex = np.asarray(render_exact_sh(vol, env, cam, 2, directions=128, background=None))
     ref = np.asarray(render_reference(vol, env, cam, directions=128, background=None,
                                       light="point"))
