@@ -8,10 +8,16 @@ For each scene (a procedural `sphere_cloud` and, when ``../shared/data`` has it,
 1/16 Disney cloud) and a sky-with-sun environment, it times, after compilation and with
 the compile time apart (first call minus the best of the repeats):
 
-- ``bare_march``: camera rays through the density only (the floor every method pays);
+- ``bare_march``: camera rays through the density only (the floor every method pays;
+  the fused march's own loop with no field);
 - ``dense``: trilinear lookups in a dense SH grid (`dense_grid_naive`, `DenseGrid`);
 - ``fitted``: the paper's global polynomial (`shfit.fit.fit_polynomial` on
   density-weighted samples) when `shfit.fit` imports;
+- ``local``: the partition-of-unity field (`shfit.fit.fit_local`, default cells and
+  degree) on the same samples;
+- each field twice: ``<name>`` with the fused one-pass march (``fused=True``; the
+  default for dense and global, not for local) and ``<name>_two_pass``
+  (``fused=False``: march, record, shade the packed samples), side by side in one run;
 - ``relight``: `relight` of the dense field's transfer images under a new sky (one
   matrix product);
 - ``exact_sh`` and ``reference``: these shade every sample by marching hundreds of
@@ -19,8 +25,11 @@ the compile time apart (first call minus the best of the repeats):
   ``--exact-size`` on the same view, and their 256x256 time is *extrapolated* by the
   ratio of shaded samples (``render_s_est``, marked as such).
 
-Image errors (rel. MSE, PSNR, FLIP) of exact_sh, dense and fitted are against the
-reference at ``--exact-size``.
+Image errors (rel. MSE, PSNR, FLIP) of exact_sh, dense, fitted and local are against
+the reference at ``--exact-size``. ``ratios`` per scene: ``fitted_over_bare`` (target
+<= 1.25), ``dense_over_fitted`` (target >= 4; also against the two-pass dense render),
+``two_pass_over_fused`` per field. ``loadavg`` (``os.getloadavg()``) is recorded at the
+start and the end: the machine is shared, and the timings move with its load.
 
 Disney cloud: y-up, turned z-up by the proper rotation (x, y, z) -> (x, -z, y)
 (`shfit.volume.y_up_to_z_up`), moved to a box whose longest axis spans [-1, 1]
@@ -37,6 +46,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import jax
@@ -129,8 +139,18 @@ def bench_scene(label, volume, args, img_dir):
         t0 = time.perf_counter()
         pts = density_samples(volume, args.fit_samples, seed=0)
         vals = transfer_at(volume, pts, bands, directions=args.directions)
+        tf = time.perf_counter()
         f = fit_polynomial(pts, vals, args.degree)
+        fit_s = time.perf_counter() - tf
         fields["fitted"] = (f, time.perf_counter() - t0)
+        from shfit.fit import fit_local
+
+        t1 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # regularised cells are reported by bench_fit
+            loc = fit_local(pts, vals)
+        # the samples and their transfer are shared: local's precompute is theirs + its fit
+        fields["local"] = (loc, (t1 - t0) - fit_s + (time.perf_counter() - t1))
     except Exception as e:  # noqa: BLE001 - report and carry on
         print(f"fitted field skipped: {type(e).__name__}: {e}")
         rows["fitted"] = dict(skipped=f"{type(e).__name__}: {e}")
@@ -138,13 +158,22 @@ def bench_scene(label, volume, args, img_dir):
     small = {}
     for name, (field, pre_s) in fields.items():
         img, r_s, c_s = timed(lambda f=field: render.render_image(
-            volume, f, l_sh, cam, background=env, occupancy=occ), args.repeats)
+            volume, f, l_sh, cam, background=env, occupancy=occ, fused=True), args.repeats)
         rows[name] = dict(render_s=r_s, compile_s=c_s, precompute_s=pre_s, size=args.size,
-                          storage_bytes=int(field.storage_bytes))
+                          storage_bytes=int(field.storage_bytes), path="fused")
         save(img_dir, f"{label}_{name}_{args.size}", img)
         small[name] = np.asarray(render.render_image(volume, field, l_sh, cam_s,
-                                                     background=env, occupancy=occ))
+                                                     background=env, occupancy=occ,
+                                                     fused=True))
         print(f"{name} {r_s:.3f} s (compile {c_s:.2f} s)", flush=True)
+        img2, r2, c2 = timed(lambda f=field: render.render_image(
+            volume, f, l_sh, cam, background=env, occupancy=occ, fused=False), args.repeats)
+        diff = float(np.abs(np.asarray(img2) - np.asarray(img)).max()
+                     / max(float(np.abs(np.asarray(img2)).max()), 1e-30))
+        rows[f"{name}_two_pass"] = dict(render_s=r2, compile_s=c2, size=args.size,
+                                        path="two_pass", max_rel_diff_vs_fused=diff)
+        print(f"{name}_two_pass {r2:.3f} s (compile {c2:.2f} s; max rel diff {diff:.1e})",
+              flush=True)
 
     ti = render.transfer_images(volume, fields["dense"][0], cam, occupancy=occ)
     samples_big = ti.samples
@@ -179,8 +208,19 @@ def bench_scene(label, volume, args, img_dir):
         if name != "reference":
             rows[name]["vs_reference"] = metrics.image_metrics(img, ref)
             rows[name]["vs_reference"]["size"] = args.exact_size
+    t = {k: v["render_s"] for k, v in rows.items() if "render_s" in v}
+    ratios = {}
+    if "fitted" in t:
+        ratios["fitted_over_bare"] = t["fitted"] / t["bare_march"]
+        ratios["dense_over_fitted"] = t["dense"] / t["fitted"]
+        ratios["dense_two_pass_over_fitted"] = t["dense_two_pass"] / t["fitted"]
+    if "local" in t:
+        ratios["local_over_bare"] = t["local"] / t["bare_march"]
+    for name in fields:
+        ratios[f"{name}_two_pass_over_fused"] = t[f"{name}_two_pass"] / t[name]
+    print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()), flush=True)
     return dict(shape=list(volume.shape), sigma_scale=float(volume.sigma_scale),
-                samples=samples_big, methods=rows)
+                samples=samples_big, methods=rows, ratios=ratios)
 
 
 def print_table(results):
@@ -189,19 +229,20 @@ def print_table(results):
         floor = rows["bare_march"]["render_s"]
         print(f"\n{label}  (shape {res['shape']}, {res['samples']} shaded samples at "
               f"{results['size']}^2; times in s, ratio to the bare march)")
-        print(f"{'method':<11}{'render_s':>10}{'x bare':>9}{'compile_s':>11}{'FLIP':>8}"
+        print(f"{'method':<17}{'render_s':>10}{'x bare':>9}{'compile_s':>11}{'FLIP':>8}"
               f"{'PSNR':>8}")
         for name, r in rows.items():
             if "skipped" in r:
-                print(f"{name:<11} skipped: {r['skipped']}")
+                print(f"{name:<17} skipped: {r['skipped']}")
                 continue
             t = r.get("render_s_est", r["render_s"])
             est = "*" if "render_s_est" in r else " "
             comp = r.get("compile_s")
             comp = float("nan") if comp is None else comp
             vs = r.get("vs_reference", {})
-            print(f"{name:<11}{t:>9.3f}{est}{t / floor:>9.1f}{comp:>11.2f}"
+            print(f"{name:<17}{t:>9.3f}{est}{t / floor:>9.2f}{comp:>11.2f}"
                   f"{vs.get('flip', float('nan')):>8.4f}{vs.get('psnr_db', float('nan')):>8.2f}")
+        print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in res.get("ratios", {}).items()))
     print("* extrapolated from --exact-size by the number of shaded samples")
 
 
@@ -228,6 +269,7 @@ def main(argv=None):
     vol = make_scene("sphere_cloud", a.cloud_res).volume
     a.shadow_step = float(np.min(np.asarray(vol.voxel_size)))  # one voxel
     results = dict(machine=f"{os.cpu_count()} CPU cores, {jax.devices()[0].platform}",
+                   loadavg_start=list(os.getloadavg()),
                    dtype="float32", size=a.size, exact_size=a.exact_size, bands=a.bands,
                    directions=a.directions, ref_directions=a.ref_directions,
                    dense_res=a.dense_res, quick=q, scenes={})
@@ -239,7 +281,10 @@ def main(argv=None):
     else:
         print(f"\n{DISNEY} absent: Disney cloud skipped")
         results["disney_cloud_skipped"] = f"{DISNEY} absent"
+    results["loadavg_end"] = list(os.getloadavg())
     print_table(results)
+    print(f"load average (1, 5, 15 min): start {results['loadavg_start']},"
+          f" end {results['loadavg_end']}")
     with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
         json.dump(results, f, indent=2, default=float)
     os.replace(f.name, out)

@@ -20,9 +20,10 @@ per fixed-size chunk of pixels (`DEFAULT_CHUNK`, padded) that stops when every r
 has left its interval or its transmittance fell below `T_CUTOFF` (early termination).
 Then one of two paths shades the samples that matter (``w_n > 0``):
 
-- *Fused, one pass* (the default for fields whose ``eval`` traces: `DenseGrid`,
-  `shfit.fit.GlobalPoly`, `shfit.fit.LocalPoly`). At each step with any ``w_n > 0`` in
-  the chunk the field is evaluated at the chunk's sample points inside the loop and
+- *Fused, one pass* (the default for cheap fields whose ``eval`` traces: `DenseGrid`,
+  `shfit.fit.GlobalPoly`; ``fused=True`` for any other traceable field). At each step
+  with any ``w_n > 0`` in the chunk the field is evaluated at the chunk's sample points
+  inside the loop and
   ``w_n t(x_n) · l`` is accumulated straight into RGB (or ``w_n t(x_n)`` into the
   transfer image when `transfer_images` asks). The light is folded into the field
   first where the field is linear in its values (a dense grid of ``K`` channels becomes
@@ -30,8 +31,8 @@ Then one of two paths shades the samples that matter (``w_n > 0``):
   is restricted to each ray once per chunk (a degree-``D`` polynomial in ``t``, held as
   ``D + 1`` Chebyshev coefficients), so a step costs a Clenshaw sum of ``D`` terms.
   `bare_march` is this loop with no field (the floor every method pays).
-- *Two passes* (`shfit.fields.Exact`, `shfit.fit.MLS`, the reference, or
-  ``fused=False``). Pass 1 records each ray's samples with ``w_n > 0`` (step index and
+- *Two passes* (`shfit.fields.Exact`, `shfit.fit.MLS`, `shfit.fit.LocalPoly`, the
+  reference, or ``fused=False``). Pass 1 records each ray's samples with ``w_n > 0`` (step index and
   weight); pass 2 packs those of the whole image on the host and evaluates the field on
   them in fixed-size padded chunks (`DEFAULT_FIELD_CHUNK`), so an expensive field runs
   only where density is non-zero and light still reaches the eye.
@@ -561,12 +562,15 @@ _TRACE_ERRORS = (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConver
 
 
 def _two_pass_by_default(field) -> bool:
-    """Fields that trace but cost more in-line than packed: `shfit.fit.MLS` searches all
-    its samples per query, and the fused loop evaluates every lane of a chunk at every
-    step, not only the samples with ``w > 0`` (measured 3x slower fused at 64x64)."""
-    from .fit import MLS
+    """Fields that trace but cost more in-line than packed. The fused loop evaluates
+    every lane of a chunk at every step with any ``w > 0``, not only the samples with
+    ``w > 0``, which pays only when a lookup costs about as much as a march step:
+    `shfit.fit.MLS` searches all its samples per query (measured 3x slower fused at
+    64x64) and `shfit.fit.LocalPoly` blends 8 cells' polynomials (2x slower fused in
+    experiments/bench_render.py --quick)."""
+    from .fit import MLS, LocalPoly
 
-    return isinstance(field, MLS)
+    return isinstance(field, MLS | LocalPoly)
 
 
 def _traceable(field, dtype) -> bool:
@@ -893,7 +897,8 @@ def transfer_images(volume: Volume, field: TransferField, camera: Camera, *,
         fused: ``True``: one pass, the field evaluated inside the march (needs a
             traceable ``field.eval``); ``False``: march, then shade the packed samples;
             ``None`` (default): fused whenever the field traces, except `Exact` (does
-            not trace) and `shfit.fit.MLS` (traces, but costs more in-line).
+            not trace), `shfit.fit.MLS` and `shfit.fit.LocalPoly` (they trace, but
+            cost more in-line).
 
     Returns:
         `TransferImages` with ``transfer (H, W, K)``.
@@ -1002,7 +1007,7 @@ def render_image(volume: Volume, field: TransferField, light, camera: Camera, *,
             (march and record, then shade the packed samples: the right one for a field
             as costly as `Exact`, which only runs where ``w_n > 0``). ``None``
             (default): fused whenever ``field.eval`` traces under jit, except for
-            `shfit.fit.MLS` (its per-query neighbour search costs more in-line).
+            `shfit.fit.MLS` and `shfit.fit.LocalPoly` (they cost more in-line).
 
     Returns:
         ``(H, W, 3)`` linear HDR radiance in the volume's dtype.

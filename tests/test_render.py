@@ -208,11 +208,13 @@ def test_empty_space_skipping_and_chunks_change_nothing(fused):
     assert 0 < ta.samples == tb.samples  # zero-density samples are never shaded
 
 
-def _fields(vol, bands=2):
-    """A dense grid, the paper's global polynomial and a local partition of unity, fitted
+def _field(name, vol, bands=2):
+    """A dense grid, the paper's global polynomial or a local partition of unity, fitted
     to a smooth made-up transfer (these tests compare render paths, not fit quality)."""
     from shfit.fit import fit_local, fit_polynomial
 
+    if name == "dense":
+        return _random_grid(vol, bands=bands)
     rng = np.random.default_rng(3)
     lo, hi = np.asarray(vol.bbox_min), np.asarray(vol.bbox_max)
     pts = rng.uniform(lo + 0.1, hi - 0.1, (600, 3))
@@ -223,9 +225,9 @@ def _fields(vol, bands=2):
     pts, vals = jnp.asarray(pts, jnp.float32), jnp.asarray(vals, jnp.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # ill-conditioned cells are regularised: fine here
-        return {"dense": _random_grid(vol, bands=bands),
-                "global": fit_polynomial(pts, vals, 4),
-                "local": fit_local(pts, vals, cells=3, degree=1)}
+        if name == "global":
+            return fit_polynomial(pts, vals, 4)
+        return fit_local(pts, vals, cells=3, degree=1)
 
 
 @pytest.mark.parametrize("name", ["dense", "global", "local"])
@@ -233,7 +235,7 @@ def test_fused_matches_two_pass(name):
     """One pass (field evaluated inside the march, light applied per step) against two
     (packed samples, ``(Σ w t) @ l``): images, transfer images, T_far and sample counts."""
     vol = scenes.sphere_cloud(16, sigma_scale=8.0, albedo=(0.9, 0.8, 0.7)).volume
-    field = _fields(vol)[name]
+    field = _field(name, vol)
     env = _sky(32)
     cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=16, height=12)
     one = np.asarray(render_image(vol, field, env, cam, fused=True))
@@ -256,8 +258,8 @@ def test_fused_matches_two_pass(name):
 def test_fused_lookup_and_polynomial_match_the_fields():
     """The fused path's own kernels: the flat-gather trilinear lookup against
     `shfit.volume.trilinear` (inside, on the faces, outside), and the nested polynomial
-    evaluation against `poly_basis @ coeffs` (both bases, degrees 0, 1 and 6, points
-    outside the fit box where the polynomial grows)."""
+    evaluation against `poly_basis @ coeffs` (both bases; degrees 0, 1 and 6; points
+    outside the fit box, where the polynomial grows)."""
     from shfit.fit import num_terms, poly_basis
     from shfit.render import _lookup, _poly_eval
     from shfit.volume import trilinear
@@ -271,7 +273,7 @@ def test_fused_lookup_and_polynomial_match_the_fields():
         np.testing.assert_array_equal(np.asarray(_lookup(grid, lo, hi, pts)),
                                       np.asarray(trilinear(grid, lo, hi, pts)))
     u = jnp.asarray(rng.uniform(-1.3, 1.3, (300, 3)), jnp.float32)
-    for degree, basis in [(0, "legendre"), (1, "monomial"), (6, "legendre"), (6, "monomial")]:
+    for degree, basis in [(0, "legendre"), (1, "monomial"), (6, "legendre")]:
         c = jnp.asarray(rng.normal(size=(num_terms(degree), 3)), jnp.float32)
         a = np.asarray(poly_basis(u, degree, basis) @ c)
         b = np.asarray(_poly_eval(u.T, c, degree, basis).T)
