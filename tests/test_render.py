@@ -141,7 +141,7 @@ def test_blob_to_the_right_and_above_appears_right_and_top():
 def test_empty_volume_renders_exactly_the_background():
     vol = scenes.empty_scene(16).volume
     env = _sky(32)
-    cam = Camera((0.3, -2.5, 0.4), (0.0, 0.0, 0.0), fov=50.0, width=12, height=10)
+    cam = Camera((0.3, -2.5, 0.4), (0.0, 0.0, 0.0), fov=50.0, width=16, height=12)
     img = render_image(vol, _random_grid(vol), env, cam)
     _, d = cam.rays()
     bg = np.asarray(env.radiance(d))
@@ -189,7 +189,7 @@ def test_empty_space_skipping_and_chunks_change_nothing(fused):
     assert occ.occupied_fraction < 0.7  # the skipping has something to skip
     field = _random_grid(vol)
     env = _sky(32)
-    cam = Camera((0.4, -3.0, 0.5), (0.0, 0.0, -0.1), fov=45.0, width=20, height=18)
+    cam = Camera((0.4, -3.0, 0.5), (0.0, 0.0, -0.1), fov=45.0, width=16, height=16)
     kw = dict(fused=fused)
     a = np.asarray(render_image(vol, field, env, cam, occupancy=occ, **kw))
     b = np.asarray(render_image(vol, field, env, cam, occupancy=full_occupancy(vol), **kw))
@@ -270,13 +270,13 @@ def test_fused_lookup_and_polynomial_match_the_fields():
     pts = pts.at[:3].set(jnp.stack([lo, hi, jnp.asarray([1.0, 0.0, 0.0])]))
     for shape in [(5, 4, 3), (5, 1, 3, 2)]:
         grid = jnp.asarray(rng.normal(size=shape), jnp.float32)
-        np.testing.assert_array_equal(np.asarray(_lookup(grid, lo, hi, pts)),
-                                      np.asarray(trilinear(grid, lo, hi, pts)))
+        np.testing.assert_array_equal(np.asarray(jax.jit(_lookup)(grid, lo, hi, pts)),
+                                      np.asarray(jax.jit(trilinear)(grid, lo, hi, pts)))
     u = jnp.asarray(rng.uniform(-1.3, 1.3, (300, 3)), jnp.float32)
     for degree, basis in [(0, "legendre"), (1, "monomial"), (6, "legendre")]:
         c = jnp.asarray(rng.normal(size=(num_terms(degree), 3)), jnp.float32)
-        a = np.asarray(poly_basis(u, degree, basis) @ c)
-        b = np.asarray(_poly_eval(u.T, c, degree, basis).T)
+        a = np.asarray(jax.jit(lambda u, c, d=degree, b=basis: poly_basis(u, d, b) @ c)(u, c))
+        b = np.asarray(jax.jit(lambda u, c, d=degree, b=basis: _poly_eval(u.T, c, d, b).T)(u, c))
         np.testing.assert_allclose(b, a, atol=TOL_ROUND_F32 * np.abs(a).max())
 
 
@@ -313,7 +313,7 @@ def test_early_termination_bounds_the_error():
 def test_constant_sky_exact_sh_matches_reference():
     vol = scenes.sphere_cloud(16, sigma_scale=6.0, albedo=0.8).volume
     env = L.constant((0.5, 1.0, 1.5), height=64, width=128)
-    cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=10, height=10)
+    cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=16, height=12)
     ex = np.asarray(render_exact_sh(vol, env, cam, 2, directions=128, background=None))
     ref = np.asarray(render_reference(vol, env, cam, directions=128, background=None,
                                       light="point"))
@@ -352,24 +352,25 @@ def test_gradients_match_finite_differences(x64):
     cam = Camera((0.3, -2.5, 0.2), (0.0, 0.0, 0.0), fov=40.0, width=5, height=4)
     wts = jnp.asarray(np.random.default_rng(0).uniform(size=(4, 5, 3)))
 
-    def loss(dens, l):
+    def loss(dens, l, differentiable=True):
         vol = Volume(dens, vol0.bbox_min, vol0.bbox_max, 3.0, 0.7)
         img = render_image(vol, field, l, cam, background=env, occupancy=occ,
-                           differentiable=True)
+                           differentiable=differentiable)
         return jnp.sum(wts * img**2)
 
     gd, gl = jax.grad(loss, argnums=(0, 1))(dens0, l0)
     assert gd.dtype == jnp.float64 and float(jnp.abs(gd).max()) > 0
     rng = np.random.default_rng(1)
     eps = 1e-6
-    for _ in range(1):
-        vd = jnp.asarray(rng.normal(size=dens0.shape))
-        vl = jnp.asarray(rng.normal(size=l0.shape))
-        fd = (loss(dens0 + eps * vd, l0 + eps * vl) - loss(dens0 - eps * vd, l0 - eps * vl)) \
-            / (2 * eps)
-        an = jnp.sum(gd * vd) + jnp.sum(gl * vl)
-        assert float(an) == pytest.approx(float(fd), rel=TOL_FD_F64, abs=1e-9)
-    # the packed renderer agrees with the differentiable one
+    # central differences through the fused (non-differentiable) path: an independent
+    # implementation of the same image, tied to the scan path by the check below
+    vd = jnp.asarray(rng.normal(size=dens0.shape))
+    vl = jnp.asarray(rng.normal(size=l0.shape))
+    fd = (loss(dens0 + eps * vd, l0 + eps * vl, False)
+          - loss(dens0 - eps * vd, l0 - eps * vl, False)) / (2 * eps)
+    an = jnp.sum(gd * vd) + jnp.sum(gl * vl)
+    assert float(an) == pytest.approx(float(fd), rel=TOL_FD_F64, abs=1e-9)
+    # the fused renderer agrees with the differentiable one
     img_p = render_image(vol0, field, l0, cam, background=env, occupancy=occ)
     img_d = render_image(vol0, field, l0, cam, background=env, occupancy=occ,
                          differentiable=True)
