@@ -183,11 +183,11 @@ def gallery(images_dir, out_path, *, title: str | None = None) -> Path | None:
         return None
     fig, axes = plt.subplots(len(names), 2, figsize=(6, 3 * len(names)), squeeze=False)
     for row, name in zip(axes, names, strict=True):
-        row[0].imshow(np.asarray(Image.open(images_dir / f"{name}.png")))
+        row[0].imshow(np.asarray(Image.open(images_dir / f"{name}.png")), interpolation="nearest")
         row[0].set_title(name, fontsize=9)
         fp = images_dir / f"{name}_flip.png"
         if fp.is_file():
-            row[1].imshow(np.asarray(Image.open(fp)))
+            row[1].imshow(np.asarray(Image.open(fp)), interpolation="nearest")
             row[1].set_title(f"{name}: FLIP error", fontsize=9)
         for ax in row:
             ax.axis("off")
