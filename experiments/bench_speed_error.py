@@ -57,6 +57,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,6 +88,8 @@ from shfit.visibility import dense_field, transfer_at  # noqa: E402
 RESULTS = ROOT / "experiments" / "results"
 #: The relighting pair: transfer images rendered once, relit from the first to the second.
 RELIGHT_FROM, RELIGHT_TO = "soft_sky", "sun12"
+#: Timed rounds of the render-floor comparison (best of; the machine is shared).
+FLOOR_REPEATS = 3
 
 
 def with_overrides(cfg, **sections):
@@ -239,13 +242,24 @@ class Bench:
 def render_floor(sc: Scene, fields: dict, env, size: int) -> dict:
     cam = render.Camera(sc.cam.origin, sc.cam.target, fov=sc.cam.fov, width=size, height=size)
     out = {}
-    _, r, c = timed(lambda: render.bare_march(sc.volume, cam, **sc.rkw), repeat=True)
-    out["bare_march"] = dict(render_s=r, compile_s=c)
+    # Interleaved rounds, so a burst of load on the shared machine hits every method.
+    fns = {"bare_march": (lambda: render.bare_march(sc.volume, cam, **sc.rkw), None)}
     for name, (field, bands) in fields.items():
         l = lighting.project_sh(env, bands)
-        _, r, c = timed(lambda f=field, l=l: render.render_image(
-            sc.volume, f, l, cam, background=env, **sc.rkw), repeat=True)
-        out[name] = dict(render_s=r, compile_s=c, storage_bytes=int(field.storage_bytes))
+        fns[name] = (lambda f=field, l=l: render.render_image(
+            sc.volume, f, l, cam, background=env, **sc.rkw), field)
+    for name, (fn, field) in fns.items():
+        _, r, c = timed(fn, repeat=True)
+        out[name] = dict(render_s=r, compile_s=c, runs=[r])
+        if field is not None:
+            out[name]["storage_bytes"] = int(field.storage_bytes)
+    for _ in range(FLOOR_REPEATS - 1):
+        for name, (fn, _f) in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            out[name]["runs"].append(time.perf_counter() - t0)
+    for v in out.values():
+        v["render_s"] = min(v["runs"])
     bare = out["bare_march"]["render_s"]
     dense = next((v["render_s"] for k, v in out.items() if k.startswith("dense")), None)
     for v in out.values():
@@ -253,7 +267,7 @@ def render_floor(sc: Scene, fields: dict, env, size: int) -> dict:
         v["dense_over_this"] = ratio(dense, v["render_s"])
     log(f"render floor at {size}^2: " + ", ".join(f"{k} {v['render_s']:.3f} s "
                                              f"(x{v['x_bare']:.2f} bare)" for k, v in out.items()))
-    return dict(size=size, rows=out)
+    return dict(size=size, rows=out, note=f"best of {FLOOR_REPEATS} interleaved rounds")
 
 
 def visibility_throughput(sc: Scene, quick: bool) -> dict:
@@ -496,7 +510,8 @@ def markdown(res, a) -> str:
           "evaluates slowly).", "", "Where it loses and where it wins (measured):", ""]
     L += [f"- {s}" for s in res["statements"]]
     fl = res["render_floor"]["rows"]
-    L += ["", f"## Render against its floor ({res['render_floor']['size']}^2, same view)", "",
+    L += ["", f"## Render against its floor ({res['render_floor']['size']}^2, same view, "
+          f"{res['render_floor']['note']})", "",
           "| method | render s | compile s | x bare march | dense / this |",
           "|---|---:|---:|---:|---:|"]
     for k, v in fl.items():
