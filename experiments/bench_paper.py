@@ -29,12 +29,13 @@ Methods, all in one run on the same machine, same view, same renderer:
   Precompute = sample placement + exact SH at the samples + the fit.
 
 Timing (`shfit.experiment.timed`): compile time is JAX's own compile events during the
-first call (jax.monitoring) and is reported apart; render times are a second, compiled
-call at the headline size (``--size``, 256x256 in the full run). The reference and
-exact-SH renders shade every sample with hundreds of shadow rays (tens of minutes per
-image at 256x256 on 2 cores), so **image error is measured at ``--error-size``** (same
-camera, fewer pixels): every method is rendered there too and compared with the
-reference (`shfit.metrics.image_metrics`: relative MSE, PSNR, HDR-FLIP).
+first call (jax.monitoring) and is reported apart; render times are the best of
+`RENDER_REPEATS` compiled calls at the headline size (the bare march is timed at the
+start and again at the end of each scene, best kept; ``--size``, 256x256 in the full
+run). The reference and exact-SH renders shade every sample with hundreds of shadow
+rays (tens of minutes per image at 256x256 on 2 cores), so **image error is measured
+at ``--error-size``** (same camera, fewer pixels): every method is rendered there too
+and compared with the reference (`shfit.metrics.image_metrics`: relative MSE, PSNR, HDR-FLIP).
 ``field_rel_rms`` is against exact SH at density-weighted probe points.
 
 Ratios. Each row gets ratios to the config's dense grid (``[dense] resolution``): storage
@@ -93,6 +94,8 @@ from shfit.visibility import (  # noqa: E402
 )
 
 RESULTS = ROOT / "experiments" / "results"
+#: Render timings at the headline size are the best of this many compiled calls.
+RENDER_REPEATS = 3
 WDAS = ROOT / ".." / "shared" / "data" / "wdas_cloud_sixteenth.vdb"
 
 #: The paper's figures (Bin Zafar et al. 2006): dense 30 MB -> fitted 28 kB, precompute
@@ -227,15 +230,28 @@ class Scene:
         return place_samples(strategy, self.volume, count, seed=seed, scene=self.scene, **kw)
 
     def render_timed(self, field, light_sh=None, env=None):
-        """Render at the headline size: (image, run_s, compile_s)."""
+        """Render at the headline size: (image, run_s, compile_s), run_s the best of
+        `RENDER_REPEATS` compiled calls."""
         l = self.light_sh if light_sh is None else light_sh
         bg = self.env if env is None else env
-        return timed(lambda: render.render_image(self.volume, field, l, self.cam,
-                                                 background=bg, **self.rkw), repeat=True)
+        return best_of(lambda: render.render_image(self.volume, field, l, self.cam,
+                                                   background=bg, **self.rkw))
 
     def error_images(self, field):
         """`TransferImages` at the error size (relight them for any light)."""
         return render.transfer_images(self.volume, field, self.cam_err, **self.rkw)
+
+
+def best_of(fn, repeats=None):
+    """``(result, run_s, compile_s)``: compile apart (the first call, `timed`), run time
+    the best of ``repeats`` compiled calls (the machine is shared; bursts of load)."""
+    repeats = RENDER_REPEATS if repeats is None else repeats
+    out, r, c = timed(fn, repeat=True)
+    for _ in range(repeats - 1):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        r = min(r, time.perf_counter() - t0)
+    return out, r, c
 
 
 def reference_at(sc: Scene, env=None, cam=None):
@@ -293,7 +309,7 @@ def bench_scene(sc: Scene, a) -> dict:
     def ferr(field):
         return float(metrics.field_rel_rms(field.eval(probes), probe_t))
 
-    _, r, c = timed(lambda: render.bare_march(v, sc.cam, **sc.rkw), repeat=True)
+    _, r, c = best_of(lambda: render.bare_march(v, sc.cam, **sc.rkw))
     rows["bare_march"] = dict(kind="floor", render_s=r, compile_s=c, storage_bytes=None,
                               precompute_s=None)
     log(f"bare march {r:.3f} s (compile {c:.2f})")
@@ -401,6 +417,11 @@ def bench_scene(sc: Scene, a) -> dict:
                               **extra)
             log(f"{name}: {fmt_bytes(field.storage_bytes)}, precompute {s_s + f_s:.2f} s, "
                 f"render {r:.3f} s, field {rows[name]['field_rel_rms']:.4f}")
+
+    # The floor again at the end (the machine is shared): keep the best of both.
+    _, r2, _ = best_of(lambda: render.bare_march(v, sc.cam, **sc.rkw))
+    rows["bare_march"]["render_s_runs"] = [rows["bare_march"]["render_s"], r2]
+    rows["bare_march"]["render_s"] = min(rows["bare_march"]["render_s"], r2)
 
     ref = err_img["reference"]
     for name, img in err_img.items():

@@ -487,7 +487,8 @@ def markdown(res, a) -> str:
     m = res["machine"]
     names = res["lights"]
     L = ["# Speed against error", "",
-         f"`python experiments/bench_speed_error.py{' --quick' if a.quick else ''}` on "
+         f"`python experiments/bench_speed_error.py{' --quick' if a.quick else ''}"
+         f"{' --scene wdas' if a.scene == 'wdas' else ''}` on "
          f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}; load average "
          f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "
          f"{' / '.join(f'{x:.1f}' for x in res['loadavg_end'])} at the end; "
@@ -605,7 +606,11 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--size", type=int, help="render-timing size (default 128; 48 quick)")
     p.add_argument("--error-size", type=int, help="image-error size (default 64; 24 quick)")
-    p.add_argument("--out", type=Path, default=RESULTS / "bench_speed_error.json")
+    p.add_argument("--scene", default="default", choices=("default", "wdas"),
+                   help="default: configs/default.toml's sphere cloud; wdas: the Disney "
+                        "cloud of configs/wdas_cloud.toml (needs ../shared/data)")
+    p.add_argument("--out", type=Path,
+                   help="default results/bench_speed_error.json (_wdas.json for --scene wdas)")
     a = p.parse_args(argv)
     q = a.quick
     a.size = a.size or (48 if q else 128)
@@ -616,7 +621,17 @@ def main(argv=None):
     t0 = time.perf_counter()
     over = ["scene.resolution=32", "render.reference_directions=128",
             "visibility.directions=128"] if q else []
-    cfg = load_config(ROOT / "configs" / "default.toml", over)
+    if a.scene == "wdas":
+        from bench_paper import WDAS
+
+        if not WDAS.is_file():
+            p.error(f"--scene wdas: {WDAS} absent (../shared/data)")
+        over = ["scene.resolution=48", *over[1:]] if q else []
+        cfg = load_config(ROOT / "configs" / "wdas_cloud.toml", over)
+    else:
+        cfg = load_config(ROOT / "configs" / "default.toml", over)
+    a.out = a.out or RESULTS / ("bench_speed_error" + ("_wdas" if a.scene == "wdas" else "")
+                                + ".json")
     sc = Scene(cfg, a.size, a.error_size)
     envs = lights(cfg)
     log(f"== {sc.name} {sc.volume.shape}; render {a.size}^2, error {a.error_size}^2")
