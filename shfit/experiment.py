@@ -369,12 +369,23 @@ def _write_flip_png(path: Path, flip_map: np.ndarray):
 
 
 def _image_metrics(img, ref):
+    """rel. MSE and PSNR of the raw image; FLIP of the image as a display shows it.
+
+    A fitted polynomial can overshoot below zero (negative radiance). rel. MSE and PSNR
+    count that error in full; HDR-FLIP needs non-negative input, so it sees the image
+    clamped at zero, and the fraction of negative pixel-channels and the minimum are
+    recorded beside it (``negative_fraction``, ``min_value``) so nothing is hidden.
+    """
     from . import metrics
 
+    img = np.asarray(img, np.float32)
     rel = metrics.rel_mse(img, ref)
     psnr = metrics.psnr(img, ref)
-    flip_mean, flip_map = metrics.flip(img, ref)
-    return dict(rel_mse=float(rel), psnr_db=float(psnr), flip=float(flip_mean)), flip_map
+    neg = img < 0
+    flip_mean, flip_map = metrics.flip(np.maximum(img, 0.0), ref)
+    out = dict(rel_mse=float(rel), psnr_db=float(psnr), flip=float(flip_mean),
+               negative_fraction=float(np.mean(neg)), min_value=float(img.min()))
+    return out, flip_map
 
 
 def _fit_model(model: str, cfg: Config, points, values, volume):
