@@ -60,6 +60,7 @@ import datetime
 import math
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -124,7 +125,16 @@ def machine_facts() -> dict:
         for line in Path("/proc/meminfo").read_text().splitlines():
             if line.startswith("MemTotal"):
                 mem = round(int(line.split()[1]) / 2**20, 1)
+    git = {}
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        def run(*cmd):
+            return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                                  timeout=10).stdout.strip()
+
+        git = dict(head=run("git", "rev-parse", "HEAD"),
+                   modified=run("git", "status", "--porcelain", "shfit").splitlines())
     return dict(platform=platform.platform(), cpu=model, cpus=os.cpu_count(), mem_gib=mem,
+                git=git,
                 python=platform.python_version(), jax=jax.__version__,
                 backend=jax.default_backend(), dtype=str(jnp.zeros(()).dtype),
                 loadavg_start=list(os.getloadavg()),
