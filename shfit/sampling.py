@@ -45,6 +45,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .fields import TransferField
+from .metrics import field_rel_rms  # re-exported: the one definition of the field error
 from .visibility import transfer_at
 from .volume import Volume
 
@@ -515,12 +516,6 @@ def _ridge_poly_fit(points, values, degree, ridge, lo, hi) -> _RidgePoly:
     G = G + ridge * jnp.mean(jnp.diag(G)) * jnp.eye(G.shape[0], dtype=dt)
     c = jnp.linalg.solve(G, P.T @ jnp.asarray(values, dt))
     return _RidgePoly(c, lo, hi, degree)
-
-
-def field_rel_rms(pred, true) -> float:
-    """``sqrt(sum |pred - true|^2 / sum |true|^2)`` over all points and coefficients."""
-    pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
-    return float(np.sqrt(np.sum((pred - true) ** 2) / max(np.sum(true**2), 1e-300)))
 
 
 # ---------------------------------------------------------- error-driven adaptive placement
