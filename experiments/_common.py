@@ -26,6 +26,9 @@ is installed in the environment, ``pip install -e .``).
   camera; `reference_at`, `exact_images`.
 - `gather_limit`, `bench_transfer`, `bench_dense`: density lookups per second of the
   visibility march and the dense builds against the machine's random-gather rate.
+- `equal_error(front, flip)`: a dense front's cost at a field's FLIP, interpolated
+  log-log, and whether the field is bracketed by the grids run (`BRACKETS`);
+  `spearman`: rank correlation.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import dataclasses
 import datetime
 import importlib.metadata
 import io
+import json
 import math
 import os
 import platform
@@ -64,6 +68,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 #: The real Disney cloud (1/16 resolution), never committed; scripts skip it when absent.
 WDAS = ROOT / ".." / "shared" / "data" / "wdas_cloud_sixteenth.vdb"
+#: OpenVDB's sample smoke plume (Houdini, half floats, 111x222x112), never committed;
+#: scripts skip it when absent (`smoke_overrides` loads it through the Disney config).
+SMOKE = ROOT / ".." / "shared" / "data" / "smoke1.vdb"
 #: Compiled calls timed after the first (compile) call, unless a script says otherwise.
 REPEATS = 5
 #: The targets of issue 7 (each a measured ratio; bench_paper and bench_speed_error).
@@ -315,6 +322,16 @@ class BenchScene:
         return render.transfer_images(self.volume, field, self.cam_err, **self.rkw)
 
 
+def smoke_overrides(resolution: int) -> list[str]:
+    """Overrides of ``configs/wdas_cloud.toml`` (y-up file scene, normalised box, sky and
+    direct sun, g = 0.6) that load `SMOKE` instead, resampled to ``resolution`` voxels on
+    its long (vertical) axis. The plume's density runs to 5.7; ``sigma_scale`` 16 (the
+    Disney cloud's) gives it an optical depth of about 0.4 through the median column seen
+    from the front and 11 through the densest (measured at 64 voxels)."""
+    return [f"scene.path={json.dumps(str(SMOKE.resolve()))}",
+            f"scene.resolution={int(resolution)}", "scene.sigma_scale=16.0"]
+
+
 def reference_at(sc: BenchScene, env=None, cam=None) -> Timing:
     """The reference render (run once: hundreds of shadow rays per sample)."""
     env = sc.env if env is None else env
@@ -445,6 +462,39 @@ def first_crossing(points, target: float):
                 return float(x), (i - 1, i)
             return loglog_at(xp, yp, x, y, target), (i - 1, i)
     return None, None
+
+
+#: Where a field's FLIP sits on a dense front (`equal_error`): between two grids run
+#: (``inside``: the equal-error cost is interpolated), no better than the cheapest grid
+#: (``coarser``: the cheapest grid's cost is an upper bound on the equal-error one), or
+#: better than every grid (``finer``: the best grid's cost is a lower bound).
+BRACKETS = ("inside", "coarser", "finer")
+
+
+def equal_error(front, flip: float) -> dict:
+    """The dense front's cost at ``flip``: ``front`` ``[(cost, flip), ...]`` of the dense
+    grids run (any order; sorted by cost here), interpolated log-log between the first
+    bracketing pair (`first_crossing`). Returns ``dense_at`` (the cost, or the bound),
+    ``bracket`` (one of `BRACKETS`) and the bracketing costs ``pair``."""
+    pts = sorted((float(c), float(f)) for c, f in front if c is not None and c > 0)
+    if not pts:
+        return dict(dense_at=None, bracket=None, pair=None)
+    x, pair = first_crossing(pts, flip)
+    if pair is None:  # better than every grid: the cheapest grid of least error bounds it
+        best = min(pts, key=lambda p: (p[1], p[0]))
+        return dict(dense_at=best[0], bracket="finer", pair=None)
+    if pair[0] is None:  # the cheapest grid already reaches it
+        return dict(dense_at=x, bracket="coarser", pair=[pts[0][0], pts[0][0]])
+    return dict(dense_at=x, bracket="inside", pair=[pts[pair[0]][0], pts[pair[1]][0]])
+
+
+def spearman(a, b) -> float | None:
+    """Spearman rank correlation (`scipy.stats.spearmanr`), None under 3 points."""
+    from scipy.stats import spearmanr
+
+    if len(a) < 3:
+        return None
+    return float(spearmanr(np.asarray(a, float), np.asarray(b, float)).statistic)
 
 
 # --------------------------------------------------------------------------------------
