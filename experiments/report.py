@@ -22,9 +22,18 @@ Both modes also *print* (never fail on) a provenance flag for each result a bloc
 - ``no provenance``: the JSON has no ``machine`` object with its git commit (results
   written before ``experiments/_common.py`` recorded it);
 - ``dirty``: ``machine.dirty``, the measured code differed from the commit;
-- ``stale``: the commit is not a descendant of the last commit touching ``shfit/``
-  (``git log -1 --format=%H -- shfit/`` against ``git merge-base --is-ancestor``): the
-  result is older than the code it measures;
+- ``stale``: a module the result measures differs between its commit and ``HEAD``
+  (``git diff --name-only <commit> HEAD -- <modules>``; the flag names them). The
+  modules a result measures (`measured_modules`) are the ``shfit/`` modules reachable
+  by imports from the script that wrote it (its ``machine.command``: ``bench_x.py`` is
+  ``experiments/bench_x.py``, ``shfit ...`` is ``shfit/cli.py``), read with `ast`
+  (no import runs): the script's own imports, those of the ``experiments/`` helpers it
+  imports (``_common.py``), and, transitively, each ``shfit`` module's imports, at
+  module level or inside a function. A name imported from the package
+  (``from shfit import Camera``) counts as the module that defines it; the package's
+  ``__init__.py`` re-exports are not followed (they change no measured code). A change
+  to the benchmark script itself, to a config or to a module outside that closure
+  leaves the result fresh;
 - ``commit unknown``: the commit is not in this clone's history.
 
 Absolute times in every table are CPU wall seconds on the machine its JSON records
@@ -43,6 +52,7 @@ a second.
 from __future__ import annotations
 
 import argparse
+import ast
 import difflib
 import json
 import math
@@ -103,8 +113,10 @@ def _git(*args) -> subprocess.CompletedProcess:
                           timeout=20)
 
 
-def flags(name: str, path: Path, d: dict | None, code_head: str | None) -> list[str]:
-    """The provenance flags of one result (printed, never failing the check)."""
+def flags(name: str, path: Path, d: dict | None,
+          modules: list[str] | None = None) -> list[str]:
+    """The provenance flags of one result (printed, never failing the check).
+    ``modules``: the files it measures (default `measured_modules` of its script)."""
     rel = path.relative_to(ROOT)
     if d is None:
         return [f"{rel}: absent (its tables say so)"]
@@ -115,24 +127,146 @@ def flags(name: str, path: Path, d: dict | None, code_head: str | None) -> list[
         return out
     if p["dirty"]:
         out.append(f"{rel}: dirty (the measured code differed from {p['commit'][:9]})")
-    if code_head is None:
-        out.append(f"{rel}: staleness unknown (no git history here)")
-    elif p["commit"] != code_head:
+    try:
         known = _git("cat-file", "-e", f"{p['commit']}^{{commit}}").returncode == 0
-        if not known:
-            out.append(f"{rel}: commit unknown ({p['commit'][:9]} not in this history)")
-        elif _git("merge-base", "--is-ancestor", code_head, p["commit"]).returncode != 0:
-            out.append(f"{rel}: stale (measured at {p['commit'][:9]}, older than the last "
-                       f"change to shfit/, {code_head[:9]})")
+    except (OSError, subprocess.SubprocessError):
+        return out + [f"{rel}: staleness unknown (no git here)"]
+    if not known:
+        out.append(f"{rel}: commit unknown ({p['commit'][:9]} not in this history)")
+        return out
+    if modules is None:
+        modules = measured_modules(script_of(name, d))
+    changed = changed_since(p["commit"], modules)
+    if changed is None:
+        out.append(f"{rel}: staleness unknown (git diff failed)")
+    elif changed:
+        more = f" and {len(changed) - 6} more" if len(changed) > 6 else ""
+        out.append(f"{rel}: stale (measured at {p['commit'][:9]}; since then "
+                   f"{len(changed)} of the {len(modules)} modules it measures changed: "
+                   f"{', '.join(changed[:6])}{more})")
     return out
 
 
-def shfit_head() -> str | None:
-    try:
-        r = _git("log", "-1", "--format=%H", "--", "shfit/")
-    except (OSError, subprocess.SubprocessError):
+def changed_since(commit: str, modules: list[str]) -> list[str] | None:
+    """Which of ``modules`` (paths from the root) differ between ``commit`` and HEAD;
+    None when git fails."""
+    if not modules:
+        return []
+    r = _git("diff", "--name-only", commit, "HEAD", "--", *modules)
+    if r.returncode != 0:
         return None
-    return r.stdout.strip() or None if r.returncode == 0 else None
+    return sorted(x for x in r.stdout.splitlines() if x)
+
+
+def script_of(name: str, d: dict) -> Path:
+    """The script whose imports say what result ``name`` measures: the first word of its
+    ``machine.command`` (``bench_x.py`` -> ``experiments/bench_x.py``; ``shfit`` ->
+    ``shfit/cli.py``), else ``experiments/<name>.py``."""
+    cmd = provenance(d).get("command") or ""
+    first = cmd.split()[0] if cmd.split() else ""
+    if first in ("shfit", "shfit.cli") or name == "default_metrics":
+        return ROOT / "shfit" / "cli.py"
+    if first.endswith(".py"):
+        return ROOT / "experiments" / Path(first).name
+    return ROOT / "experiments" / f"{name}.py"
+
+
+def _module_path(module: str) -> Path | None:
+    """The file of a dotted module under the root (``shfit.render`` ->
+    ``shfit/render.py`` or ``shfit/render/__init__.py``), None when there is none."""
+    base = ROOT.joinpath(*module.split("."))
+    for p in (base.with_suffix(".py"), base / "__init__.py"):
+        if p.is_file():
+            return p
+    return None
+
+
+def _package_exports(package: str) -> dict[str, str]:
+    """``name -> module`` of the ``from .x import name`` lines in a package's
+    ``__init__.py`` (what ``from package import name`` resolves to)."""
+    p = _module_path(package)
+    out: dict[str, str] = {}
+    if p is None or p.name != "__init__.py":
+        return out
+    for node in ast.walk(_parse(p)):
+        if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+            for a in node.names:
+                out[a.asname or a.name] = f"{package}.{node.module}"
+    return out
+
+
+def _parse(path: Path) -> ast.AST:
+    try:
+        return ast.parse(path.read_text(), str(path))
+    except (OSError, SyntaxError, ValueError):
+        return ast.Module(body=[], type_ignores=[])
+
+
+def _imports(path: Path, package: str | None) -> set[str]:
+    """Dotted modules imported anywhere in ``path`` (``package``: the file's own
+    package, for relative imports; names imported from a package resolved by
+    `_package_exports`)."""
+    out: set[str] = set()
+    for node in ast.walk(_parse(path)):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                if package is None:
+                    continue
+                parts = package.split(".")
+                parts = parts[:len(parts) - (node.level - 1)]
+                mod = ".".join(parts + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            exports = _package_exports(mod)
+            for a in node.names:
+                sub = f"{mod}.{a.name}"
+                if _module_path(sub) is not None:
+                    out.add(sub)  # a submodule (from shfit import render)
+                elif a.name in exports:
+                    out.add(exports[a.name])  # a re-exported name: its module
+                else:
+                    out.add(mod)  # a name defined in mod itself
+    return out
+
+
+#: The package whose modules a result measures.
+PACKAGE = "shfit"
+
+
+def measured_modules(script: Path) -> list[str]:
+    """The `PACKAGE` modules (paths from the root, sorted) that ``script`` reaches by
+    imports (module docstring, ``stale``); the script itself and helpers beside it
+    (``experiments/_common.py``) are followed but not listed. Empty when the script is
+    absent."""
+    if not script.is_file():
+        return []
+    seen: set[Path] = set()
+    todo: list[tuple[Path, str | None]] = [(script, None)]
+    found: set[str] = set()
+    if script.is_relative_to(ROOT / PACKAGE):
+        rel = script.relative_to(ROOT).with_suffix("")
+        found.add(str(script.relative_to(ROOT)))
+        todo = [(script, ".".join(rel.parts[:-1]))]
+    while todo:
+        path, package = todo.pop()
+        if path in seen:
+            continue
+        seen.add(path)
+        for mod in _imports(path, package):
+            if mod == PACKAGE or mod.startswith(PACKAGE + "."):
+                p = _module_path(mod)
+                if p is None or p == ROOT / PACKAGE / "__init__.py":
+                    continue  # the package's re-exports are not followed
+                found.add(str(p.relative_to(ROOT)))
+                pkg = mod if p.name == "__init__.py" else mod.rpartition(".")[0]
+                todo.append((p, pkg))
+            elif package is None and "." not in mod:
+                helper = script.parent / f"{mod}.py"  # from _common import ...
+                if helper.is_file():
+                    todo.append((helper, None))
+    return sorted(found)
 
 
 # --------------------------------------------------------------------------------------
@@ -590,7 +724,8 @@ def block_provenance(_name) -> list[str]:
                    rows, "llllll"), "",
             "Every absolute time is CPU wall seconds on that machine (no GPU was lent for "
             "these runs); `python experiments/report.py` also prints which results are "
-            "stale (older than the last change to `shfit/`)."]
+            "stale (a `shfit/` module its script reaches by imports changed since its "
+            "commit)."]
 
 
 #: The results the blocks read (the provenance table lists them in this order).
@@ -690,11 +825,10 @@ def main(argv=None) -> int:
                     f"{f} [{name}] as committed", f"{f} [{name}] from the JSON"))
         if not a.check and changed:
             f.write_text(new)
-    head = shfit_head()
     for name in SOURCES:
         if name in used:
             path, d = result(name)
-            for msg in flags(name, path, d, head):
+            for msg in flags(name, path, d):
                 print(f"flag: {msg}")
     if a.check:
         if bad:

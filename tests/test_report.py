@@ -113,42 +113,83 @@ def _git(cwd, *args):
                           text=True).stdout.strip()
 
 
-def test_stale_dirty_and_unrecorded_results_are_flagged(report, tmp_path, capsys):
+def _repo(tmp_path):
+    """A git repository: experiments/bench_render.py imports shfit.a (directly) and,
+    through experiments/_common.py, shfit.c by a package re-export; shfit/a.py imports
+    shfit/b.py relatively (inside a function); shfit/unrelated.py is imported by none."""
     _git(tmp_path, "init", "-q")
     _git(tmp_path, "config", "user.email", "t@example.com")
     _git(tmp_path, "config", "user.name", "t")
-    (tmp_path / "shfit").mkdir()
-    (tmp_path / "shfit" / "m.py").write_text("x = 1\n")
-    _git(tmp_path, "add", "shfit/m.py")
+    files = {
+        "shfit/__init__.py": "from .c import C as C\nfrom .unrelated import U as U\n",
+        "shfit/a.py": "def f():\n    from . import b\n    return b.x\n",
+        "shfit/b.py": "x = 1\n",
+        "shfit/c.py": "C = 1\n",
+        "shfit/unrelated.py": "U = 1\n",
+        "experiments/_common.py": "from shfit import C\n",
+        "experiments/bench_render.py": "import numpy\nfrom _common import C\n"
+                                       "from shfit.a import f\n",
+    }
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    _git(tmp_path, "add", *files)
     _git(tmp_path, "commit", "-q", "-m", "one")
-    old = _git(tmp_path, "rev-parse", "HEAD")
-    (tmp_path / "shfit" / "m.py").write_text("x = 2\n")
-    _git(tmp_path, "commit", "-q", "-am", "two: the measured code changes")
-    new = _git(tmp_path, "rev-parse", "HEAD")
-    (tmp_path / "notes.txt").write_text("docs only\n")
-    _git(tmp_path, "add", "notes.txt")
-    _git(tmp_path, "commit", "-q", "-m", "three: no change to shfit/")
-    newest = _git(tmp_path, "rev-parse", "HEAD")
-    assert report.shfit_head() == new
-    head = report.shfit_head()
+    return _git(tmp_path, "rev-parse", "HEAD")
+
+
+def _change(tmp_path, rel, text, msg):
+    (tmp_path / rel).write_text(text)
+    _git(tmp_path, "commit", "-q", "-am", msg)
+    return _git(tmp_path, "rev-parse", "HEAD")
+
+
+def test_measured_modules_follow_imports(report, tmp_path):
+    _repo(tmp_path)
+    script = report.script_of("bench_render", _render_json(_machine()))
+    assert script == tmp_path / "experiments" / "bench_render.py"
+    # a: imported; b: a's function-local relative import; c: re-exported by the package
+    # and imported through _common; not unrelated.py, not the package's __init__.py.
+    assert report.measured_modules(script) == ["shfit/a.py", "shfit/b.py", "shfit/c.py"]
+    assert report.script_of("default_metrics", dict(machine=dict(
+        command="shfit run configs/default.toml"))) == tmp_path / "shfit" / "cli.py"
+
+
+def test_stale_only_when_a_measured_module_changed(report, tmp_path, capsys):
+    one = _repo(tmp_path)
 
     def flags(obj):
         p = _write(report, "bench_render", obj)
-        return " ".join(report.flags("bench_render", p, json.loads(p.read_text()), head))
+        return " ".join(report.flags("bench_render", p, json.loads(p.read_text())))
 
-    assert "stale" in flags(_render_json(_machine(old)))
-    assert flags(_render_json(_machine(new))) == ""
-    assert flags(_render_json(_machine(newest))) == ""  # later commits, same shfit/
-    f = flags(_render_json(_machine(new, dirty=True)))
+    assert flags(_render_json(_machine(one))) == ""
+    # A module the benchmark does not reach, the package's re-exports and the script
+    # itself change: the result is not stale.
+    _change(tmp_path, "shfit/unrelated.py", "U = 2\n", "two: unrelated")
+    _change(tmp_path, "shfit/__init__.py", "from .c import C as C\n", "three: init")
+    _change(tmp_path, "experiments/bench_render.py",
+            "from _common import C\nfrom shfit.a import f\n", "four: the script")
+    assert flags(_render_json(_machine(one))) == ""
+    # A module reached only transitively (a's function-local import) changes: stale,
+    # naming it.
+    five = _change(tmp_path, "shfit/b.py", "x = 2\n", "five: b")
+    f = flags(_render_json(_machine(one)))
+    assert "stale" in f and "shfit/b.py" in f and "shfit/a.py" not in f
+    assert flags(_render_json(_machine(five))) == ""  # measured after the change
+    # Through _common's package import: stale.
+    _change(tmp_path, "shfit/c.py", "C = 2\n", "six: c")
+    assert "shfit/c.py" in flags(_render_json(_machine(five)))
+    # Dirty, unrecorded and unknown commits.
+    six = _git(tmp_path, "rev-parse", "HEAD")
+    f = flags(_render_json(_machine(six, dirty=True)))
     assert "dirty" in f and "stale" not in f
     assert "no provenance" in flags(dict(scenes={}, machine="2 CPU cores"))
     assert "commit unknown" in flags(_render_json(_machine("1" * 40)))
     # The first provenance form (git: {head, dirty}) is read too.
-    first = _render_json(dict(_machine(), git=dict(head=old, dirty=True)))
-    f = flags(first)
+    f = flags(_render_json(dict(_machine(), git=dict(head=one, dirty=True))))
     assert "stale" in f and "dirty" in f
     # main prints the flags and does not fail on them.
-    _write(report, "bench_render", _render_json(_machine(old)))
+    _write(report, "bench_render", _render_json(_machine(one)))
     md = _markdown(tmp_path, "render")
     report.main(["--files", str(md)])
     capsys.readouterr()
