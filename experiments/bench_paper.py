@@ -1,32 +1,47 @@
 """The paper's table: dense SH grid (naive and swept) against fitted fields, side by side.
 
-Run:  python experiments/bench_paper.py [--quick] [--scenes paper,wdas]
-Out:  experiments/results/bench_paper.json (atomic) and bench_paper.md (the tables), and
-      a printed copy of the Markdown; ``--quick`` writes bench_paper_quick.json/.md.
+Run:  python experiments/bench_paper.py [--quick] [--scenes paper,wdas,smoke] [--size N]
+Out:  experiments/results/bench_paper.json (atomic), bench_paper.md (the tables) and
+      bench_paper_<scene>_fronts.png (the Pareto fronts), and a printed copy of the
+      Markdown; ``--quick`` writes bench_paper_quick.* (git-ignored) instead.
 
 Scenes (each from its config in ``configs/``, built by `shfit.experiment.RunSetup`):
 
 - ``paper``: `configs/paper.toml`, the paper's 204x173x321 sphere-primitive cloud;
-- ``wdas``: `configs/wdas_cloud.toml`, the real 1/16 Disney cloud from ``../shared/data``
-  (skipped, with a message in the JSON and the table, when the file is absent).
+- ``wdas``: `configs/wdas_cloud.toml`, the real 1/16 Disney cloud from ``../shared/data``;
+- ``smoke``: OpenVDB's smoke plume ``../shared/data/smoke1.vdb`` (half floats, Houdini
+  y-up) through the Disney cloud's config (`SMOKE_OVERRIDES`: the file, ``up = "y"``,
+  its own extinction scale, resampled to `SMOKE_VOXELS` on its long axis).
+
+A file scene that is absent is skipped, with a message in the JSON and the table.
 
 Methods, all in one run on the same machine, same view, same renderer:
 
 - ``bare_march``: camera rays through the density, no lighting (the render floor);
 - ``reference``: direct quadrature of ``∫ L_env V dω`` at every camera sample (truth);
 - ``exact_sh``: exact SH transfer at every camera sample (the SH truncation floor);
-- ``dense_sweep@R``: the dense SH grid with R nodes along the longest axis, built by
-  the swept optical-depth volume (`dense_grid_sweep`, our best dense build);
+- ``dense_sweep@R``: the dense SH grid with R nodes along the longest axis (5 up to the
+  config's grid and beyond: a ladder coarse enough that every fit is bracketed), built
+  by the swept optical-depth volume (`dense_grid_sweep`, our best dense build);
 - ``dense_naive@R``: the paper's naive build (`transfer_at` at every node). When the grid
   has more than ``--naive-max-nodes`` nodes it is timed on a random subset of
   ``--naive-sample`` nodes and extrapolated to the grid by the number of density lookups
   (`shfit.visibility.count_lookups`), marked ``extrapolated``; its field, render and
-  image are then those of the swept grid of the same nodes (same nodes, same quadrature; the two
-  builds agree to discretisation error, checked at full size in ``--quick``);
+  image are then those of the swept grid of the same nodes (same nodes, same quadrature;
+  the two builds agree to discretisation error);
 - fitted fields ``global`` (the paper's global polynomial, degree 3), ``local``
-  (partition of unity of quadratics) and ``mls`` (moving least squares), each at
-  several sample counts, samples placed on and around the isosurface as in the paper.
-  Precompute = sample placement + exact SH at the samples + the fit.
+  (partition of unity of quadratics) and ``mls`` (moving least squares), named
+  ``model@count[/placement][+weights]``:
+
+  - the paper's placement (`PAPER_PLACEMENT`, on and around the isosurface) at every
+    count of the ladder (MLS at one count);
+  - each placement of `PLACEMENTS` at the probe count (1000), per model; the best by
+    FLIP (``placement`` in the JSON) is run at every count too;
+  - both placements (the paper's and the best) each with ``[fit] weights = "views"``
+    (`WEIGHTS`, `shfit.weights`: sigma_t times the transmittance averaged over 12 views)
+    beside the unweighted fit (``weight_pairs``, side by side in the table).
+
+  Precompute = sample placement + exact SH at the samples + the weights + the fit.
 
 Timing (`_common.timed`): compile time is JAX's own compile events during the first
 call (jax.monitoring) and is reported apart; render times are the median of
@@ -34,14 +49,28 @@ call (jax.monitoring) and is reported apart; render times are the median of
 ``render_max_s``), every field's renders *interleaved* with the bare march's
 (`_common.interleaved`, after all fields are built), so a burst of load on the shared
 machine hits all of them. Builds, sampling and fits are timed once (the first call less
-its compile time). **One image size** (``--size``, 64x64 by default, 24x24 with
-``--quick``) for every render time and every image error (``timed_size`` =
-``error_size`` in the JSON): the reference and exact-SH renders shade every sample with
-hundreds of shadow rays (tens of minutes per image at the paper's 256x256 on 2 busy
-cores), so the default is the size at which both can be measured; ``--size 256`` runs
-the paper's size. Image error: `shfit.metrics.image_error` against the reference
-(relative MSE, PSNR, HDR-FLIP of the image clamped at zero, and the negative fraction
-and minimum); ``field_rel_rms`` is against exact SH at density-weighted probe points.
+its compile time). **One image size per scene** for every render time and every image
+error (``timed_size`` = ``error_size`` in each scene of the JSON): each field's image
+error is of its first `render_image` call, the very render then timed. The reference
+and exact-SH renders shade every sample with hundreds of shadow rays, minutes per 64x64
+image of the paper's cloud on 2 busy cores and growing with the pixel count, so the
+default sizes (`SIZES`) are those at which a full run of the three scenes fits in an
+hour there; ``--size 256`` runs the paper's size. Image error:
+`shfit.metrics.image_error` against the reference (relative MSE, PSNR, HDR-FLIP of the
+image clamped at zero, and the negative fraction and minimum); ``field_rel_rms`` is
+against exact SH at density-weighted probe points.
+
+Pareto fronts (``front_plots``, `_common.front_panel`): FLIP against storage,
+precompute and render time, every fit by model (hollow: weighted; triangles: the
+paper's placement), the dense grids as a line (the dense front), the Pareto front of
+all fields and the exact-SH floor.
+
+Quick mode (``--quick``, a smoke run of every code path, not a result): the sphere
+cloud alone unless ``--scenes`` names more (each scene costs about as much: its own
+compiles), each at a quarter resolution (48-80 voxels on the long axis), 24x24 pixels,
+128 directions, dense grids 5 and 20, one sample count (256, the probe count and the
+naive subset too, so `transfer_at` compiles for one shape), 2 timed rounds. It is
+compile-bound: its wall time is in the JSON (``wall_s``, per scene too) beside the load average.
 
 Ratios. Each row gets ratios to the config's dense grid (``[dense] resolution``): storage
 (dense / row), precompute (dense naive / row and dense sweep / row) and render
@@ -83,6 +112,7 @@ from _common import (
     finish_facts,
     fmt_bytes,
     fnum,
+    front_panel,
     image_error,
     interleaved,
     log,
@@ -90,6 +120,7 @@ from _common import (
     ratio,
     reference_at,
     results_path,
+    save_figure,
     timed,
     write_json,
     write_text,
@@ -108,9 +139,34 @@ ROOT = RESULTS.parents[1]
 #: The paper's figures (Bin Zafar et al. 2006): dense 30 MB -> fitted 28 kB, precompute
 #: 47 min -> 55 s, render 4x faster than trilinear lookups in the dense grid.
 PAPER = dict(storage_ratio=30e6 / 28e3, precompute_ratio=47 * 60 / 55, render_ratio=4.0)
+#: The paper's sample placement (on and around the isosurface), run at every count.
+PAPER_PLACEMENT = "isosurface"
+#: The other placements measured per model at the probe count; the best of them and the
+#: paper's, by FLIP, is run at every count too. Density sampling is the one that beat the
+#: paper's placement in bench_sampling and bench_speed_error (the local field's FLIP
+#: about halved); the others of `shfit.sampling.STRATEGIES` did not, and each placement
+#: costs a fit per model (minutes for the local model on the paper's cloud).
+PLACEMENTS = ("density",)
+#: The weighted fits run beside the unweighted (`[fit] weights`, `shfit.weights`):
+#: sigma_t times the transmittance averaged over 12 views around the volume.
+WEIGHTS = ("none", "views")
+SCENES = ("paper", "wdas", "smoke")
+#: OpenVDB's smoke plume (half floats, Houdini y-up), never committed; skipped when absent.
+SMOKE = WDAS.parent / "smoke1.vdb"
+#: Overrides of `configs/wdas_cloud.toml` that make it the smoke scene: the file, its up
+#: axis, resampled to this many voxels on its long axis (222 in the file), and an
+#: extinction scale for its density (0..5.7, mean 0.062 against the cloud's 0..1).
+SMOKE_OVERRIDES = (f"scene.path={SMOKE}", 'scene.up="y"', "scene.sigma_scale=8.0")
+SMOKE_VOXELS, SMOKE_VOXELS_QUICK = 112, 48
+#: Image size (pixels square, for every time and every error) per scene, full run and
+#: quick: the full run's reference costs minutes per 64x64 image on 2 shared cores and
+#: grows with the pixel count (see the module docstring).
+SIZES = dict(paper=64, wdas=128, smoke=64)
+SIZE_QUICK = 24
 
 
-def naive_dense_time(sc: BenchScene, res, sample: int, seed: int = 5):
+def naive_dense_time(sc: BenchScene, res, sample: int, seed: int = 5,
+                     repeats: int = REPEATS):
     """Time of the naive build (`transfer_at` at every node) on ``sample`` random nodes,
     extrapolated to all nodes by the lookup count: ``(seconds, compile_s, detail)``."""
     v = sc.volume
@@ -118,7 +174,7 @@ def naive_dense_time(sc: BenchScene, res, sample: int, seed: int = 5):
     dirs, _ = sphere_rule(sc.cfg.visibility.directions)
     sub = g[np.random.default_rng(seed).choice(len(g), min(sample, len(g)), replace=False)]
     sub = jnp.asarray(sub, v.density.dtype)
-    t = timed(lambda: transfer_at(v, sub, sc.bands, **sc.tkw))
+    t = timed(lambda: transfer_at(v, sub, sc.bands, **sc.tkw), repeats)
     run_s = t.median_s
     l_all = count_lookups(v, g, dirs, step=sc.vstep)
     l_sub = count_lookups(v, sub, dirs, step=sc.vstep)
@@ -137,7 +193,15 @@ def grid_res(volume, longest: int) -> tuple[int, int, int]:
 # One scene
 
 
+def fit_name(model: str, n: int, strategy: str, weights: str) -> str:
+    """``model@n``, with ``/strategy`` unless the paper's placement and ``+weights``
+    unless unweighted."""
+    return (f"{model}@{n}" + ("" if strategy == PAPER_PLACEMENT else f"/{strategy}")
+            + ("" if weights == "none" else f"+{weights}"))
+
+
 def bench_scene(sc: BenchScene, a) -> dict:
+    t_scene = time.perf_counter()
     v = sc.volume
     log(f"\n== {sc.name}: shape {v.shape}, occupied {v.occupied_fraction():.3f}, "
         f"{a.size}^2 for every time and error")
@@ -150,8 +214,19 @@ def bench_scene(sc: BenchScene, a) -> dict:
     def ferr(field):
         return float(metrics.field_rel_rms(field.eval(probes), probe_t))
 
-    # Every render is timed at the end, interleaved with the bare march (renders[name]).
+    # Every render is timed at the end, interleaved with the bare march (renders[name]);
+    # its first call (the compile) is made as each field is built, and its image is the
+    # one scored: the error is of the very image that is timed.
     renders: dict[str, object] = {}
+    render_compile: dict[str, float] = {}
+
+    def image_of(name, field):
+        t = timed(lambda: render.render_image(v, field, sc.light_sh, sc.cam,
+                                              background=sc.env, **sc.rkw), repeats=0)
+        renders[name] = field
+        render_compile[name] = t.compile_s
+        err_img[name] = np.asarray(t.result)
+
     rows["bare_march"] = dict(kind="floor", storage_bytes=None, precompute_s=None)
 
     t = reference_at(sc)
@@ -164,6 +239,7 @@ def bench_scene(sc: BenchScene, a) -> dict:
 
     t = exact_images(sc)
     ti, r, c = t.result, t.median_s, t.compile_s
+    del t
     err_img["exact_sh"] = np.asarray(render.relight(ti, sc.light_sh, background=sc.env))
     rows["exact_sh"] = dict(kind="exact_sh", storage_bytes=density_bytes, precompute_s=0.0,
                             render_s_once=r, compile_s=c, field_rel_rms=0.0,
@@ -176,10 +252,8 @@ def bench_scene(sc: BenchScene, a) -> dict:
         t = timed(lambda res=res: dense_field(v, res, sc.bands, method="sweep", **sc.tkw),
                   repeats=0)
         field, pre, pre_c = t.result, t.median_s, t.compile_s
-        ti = sc.error_images(field)
         name = f"dense_sweep@{R}"
-        renders[name] = field
-        err_img[name] = np.asarray(render.relight(ti, sc.light_sh, background=sc.env))
+        image_of(name, field)
         rows[name] = dict(kind="dense", build="sweep", longest=R, resolution=list(res),
                           storage_bytes=int(field.storage_bytes), precompute_s=pre,
                           precompute_compile_s=pre_c, field_rel_rms=ferr(field),
@@ -192,16 +266,15 @@ def bench_scene(sc: BenchScene, a) -> dict:
             t = timed(lambda res=res: dense_field(v, res, sc.bands, method="naive",
                                                   **sc.tkw), repeats=0)
             nf, npre, npre_c = t.result, t.median_s, t.compile_s
-            renders[nname] = nf
-            nti = sc.error_images(nf)
-            err_img[nname] = np.asarray(render.relight(nti, sc.light_sh, background=sc.env))
+            image_of(nname, nf)
             diff = float(metrics.field_rel_rms(nf.eval(probes), field.eval(probes)))
             rows[nname] = dict(kind="dense", build="naive", longest=R, resolution=list(res),
                                storage_bytes=int(nf.storage_bytes), precompute_s=npre,
                                precompute_compile_s=npre_c, field_rel_rms=ferr(nf),
                                extrapolated=False, naive_vs_sweep_rel_rms=diff)
         else:
-            npre, npre_c, detail = naive_dense_time(sc, res, a.naive_sample)
+            npre, npre_c, detail = naive_dense_time(sc, res, a.naive_sample,
+                                                    repeats=a.repeats)
             err_img[nname] = err_img[name]
             rows[nname] = dict(kind="dense", build="naive", longest=R, resolution=list(res),
                                storage_bytes=int(field.storage_bytes), precompute_s=npre,
@@ -213,36 +286,73 @@ def bench_scene(sc: BenchScene, a) -> dict:
         log(f"{nname}: build {npre:.1f} s"
             + (" (extrapolated)" if rows[nname]["extrapolated"] else ""))
 
-    # Fitted fields.
-    for n in a.counts:
-        def sample_and_integrate(n=n):
-            pts = sc.samples(n)
-            pts = getattr(pts, "points", pts)  # adaptive placement returns a result
-            return pts, transfer_at(v, pts, sc.bands, **sc.tkw)
+    # Fitted fields: the paper's placement (isosurface) at every count, each model; the
+    # placements of `a.placements` at the probe count; the best placement per model at
+    # every count; each of those unweighted and with `a.weights` (the pairs).
+    samples: dict[tuple[str, int], tuple] = {}
 
-        t = timed(sample_and_integrate, repeats=0)
-        (pts, vals), s_s, s_c = t.result, t.median_s, t.compile_s
-        for model in a.models:
-            if model == "mls" and n not in a.mls_counts:
-                continue
-            t = timed(lambda m=model, p=pts, t=vals: fit_model(m, sc.cfg, p, t, v), repeats=0)
-            field, f_s, f_c = t.result, t.median_s, t.compile_s
-            name = f"{model}@{n}"
-            ti = sc.error_images(field)
-            renders[name] = field
-            err_img[name] = np.asarray(render.relight(ti, sc.light_sh, background=sc.env))
-            cond = getattr(field, "cond", None)
-            rows[name] = dict(kind="fitted", model=model, samples=int(n),
-                              degree={"global": sc.cfg.fit.degree,
-                                      "local": sc.cfg.fit.local_degree,
-                                      "mls": sc.cfg.fit.mls_degree}[model],
-                              storage_bytes=int(field.storage_bytes),
-                              precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
-                              precompute_compile_s=s_c + f_c,
-                              field_rel_rms=ferr(field),
-                              cond=None if cond is None else float(np.max(np.asarray(cond))))
-            log(f"{name}: {fmt_bytes(field.storage_bytes)}, precompute {s_s + f_s:.2f} s, "
-                f"field {rows[name]['field_rel_rms']:.4f}")
+    def sample_set(strategy, n):
+        if (strategy, n) not in samples:
+            def run(n=n, strategy=strategy):
+                pts = sc.samples(n, strategy=strategy)
+                pts = getattr(pts, "points", pts)  # adaptive placement returns a result
+                return pts, transfer_at(v, pts, sc.bands, **sc.tkw)
+
+            t = timed(run, repeats=0)
+            samples[strategy, n] = (*t.result, t.median_s, t.compile_s)
+        return samples[strategy, n]
+
+    def fitted(model, n, strategy, weights):
+        name = fit_name(model, n, strategy, weights)
+        if name in rows:
+            return name
+        pts, vals, s_s, s_c = sample_set(strategy, n)
+        cfg = _with_fit(sc.cfg, weights=weights)
+        t = timed(lambda: fit_model(model, cfg, pts, vals, v, camera=sc.cam,
+                                    light_sh=sc.light_sh), repeats=0)
+        field, f_s, f_c = t.result, t.median_s, t.compile_s
+        image_of(name, field)
+        cond = getattr(field, "cond", None)
+        rows[name] = dict(kind="fitted", model=model, samples=int(n), strategy=strategy,
+                          weights=weights,
+                          degree={"global": cfg.fit.degree, "local": cfg.fit.local_degree,
+                                  "mls": cfg.fit.mls_degree}[model],
+                          storage_bytes=int(field.storage_bytes),
+                          precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
+                          precompute_compile_s=s_c + f_c, field_rel_rms=ferr(field),
+                          cond=None if cond is None else float(np.max(np.asarray(cond))))
+        # FLIP now (for the best placement); the row's full image error comes at the end.
+        rows[name]["image"] = image_error(err_img[name], err_img["reference"])
+        log(f"{name}: {fmt_bytes(field.storage_bytes)}, precompute {s_s + f_s:.2f} s, "
+            f"field {rows[name]['field_rel_rms']:.4f}, FLIP {_flip(rows[name]):.4f}")
+        return name
+
+    def counts_of(model):
+        return a.mls_counts if model == "mls" else a.counts
+
+    for model in a.models:
+        for n in counts_of(model):
+            fitted(model, n, PAPER_PLACEMENT, "none")
+    placement = {}
+    for model in a.models:
+        n = a.placement_count if a.placement_count in counts_of(model) else \
+            counts_of(model)[0]
+        cand = {PAPER_PLACEMENT: fit_name(model, n, PAPER_PLACEMENT, "none")}
+        for strategy in a.placements:
+            cand[strategy] = fitted(model, n, strategy, "none")
+        best = min(cand, key=lambda k: _flip(rows[cand[k]]))
+        placement[model] = dict(count=n, flip={k: _flip(rows[c]) for k, c in cand.items()},
+                                best=best)
+        log(f"{model}: best placement at {n} samples: {best} ("
+            + ", ".join(f"{k} {f:.4f}" for k, f in placement[model]["flip"].items()) + ")")
+        for m in counts_of(model):
+            fitted(model, m, best, "none")
+    for model in a.models:
+        for strategy in dict.fromkeys((PAPER_PLACEMENT, placement[model]["best"])):
+            for n in counts_of(model):
+                if n in a.weight_counts:
+                    for w in a.weights:
+                        fitted(model, n, strategy, w)
 
     # Renders: every field and the bare march, their repeats interleaved (a burst of
     # load on the shared machine hits all of them), at the size the errors are measured.
@@ -254,6 +364,8 @@ def bench_scene(sc: BenchScene, a) -> dict:
     times = interleaved(fns, a.repeats)
     for name, t in times.items():
         rows[name].update(t.record("render_s"))
+        if name in render_compile:  # compiled when the field was built
+            rows[name]["compile_s"] = render_compile[name]
     for r in rows.values():
         if r.get("render_of"):
             r.update({k: rows[r["render_of"]][k] for k in
@@ -262,14 +374,15 @@ def bench_scene(sc: BenchScene, a) -> dict:
 
     ref = err_img["reference"]
     for name, img in err_img.items():
-        if name != "reference":
+        if name != "reference" and "image" not in rows[name]:
             rows[name]["image"] = image_error(img, ref)
     base = a.dense_baseline if a.dense_baseline in a.dense else a.dense[-1]
     add_ratios(rows, base)
     eq = equal_error(rows)
     return dict(scene=sc.facts(), dense_baseline=base, rows=rows,
                 timed_size=a.size, error_size=a.size, equal_error=eq,
-                targets=targets(rows, eq))
+                placement=placement, weight_pairs=weight_pairs(rows, eq),
+                targets=targets(rows, eq), wall_s=time.perf_counter() - t_scene)
 
 
 # --------------------------------------------------------------------------------------
@@ -393,6 +506,64 @@ def dense_front_at(rows: dict, sweeps: dict, flip: float) -> dict:
                                          front[i + 1] if g is not d else front[0]],
                 storage_bytes=at("storage_bytes"), sweep_s=at("precompute_s"),
                 naive_s=at("precompute_s", gn, dn), render_s=at("render_s"), front=front)
+
+
+def weight_pairs(rows, eq) -> list[dict]:
+    """Each weighted fit beside its unweighted twin (same model, count, placement): FLIP,
+    field rel RMS, precompute and the interpolated equal-FLIP storage ratio of both."""
+    interp = {e["fit"]: e.get("storage_ratio_interp") for e in eq["dense_matching_fit"]}
+    out = []
+    for k, r in rows.items():
+        if r["kind"] != "fitted" or r.get("weights", "none") == "none":
+            continue
+        twin = fit_name(r["model"], r["samples"], r["strategy"], "none")
+        u = rows.get(twin)
+        if u is None:
+            continue
+        out.append(dict(model=r["model"], samples=r["samples"], strategy=r["strategy"],
+                        weights=r["weights"], unweighted=twin, weighted=k,
+                        flip=[_flip(u), _flip(r)],
+                        field_rel_rms=[u.get("field_rel_rms"), r.get("field_rel_rms")],
+                        precompute_s=[u.get("precompute_s"), r.get("precompute_s")],
+                        storage_ratio_interp=[interp.get(twin), interp.get(k)],
+                        flip_ratio=ratio(_flip(r), _flip(u))))
+    return out
+
+
+def front_plots(res: dict, prefix: Path) -> list[str]:
+    """``<prefix>_fronts.png``: FLIP against storage, precompute and render time
+    (`_common.front_panel`: each fit by model, hollow when weighted, a triangle at the
+    paper's placement; the dense front through its grids; the Pareto front of all
+    fields; the exact-SH floor)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # slow to import: plots only
+
+    rows = res["rows"]
+    pts = []
+    for k, r in rows.items():
+        if r["kind"] == "dense" and r.get("build") == "sweep":
+            pts.append(dict(r, model="dense", name=k))
+        elif r["kind"] == "fitted":
+            pts.append(dict(r, name=k, paper_placement=r["strategy"] == PAPER_PLACEMENT))
+    s = res["scene"]
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6))
+    for ax, (key, label) in zip(axes, (("storage_bytes", "storage (bytes)"),
+                                       ("precompute_s", "precompute s (after compile)"),
+                                       ("render_s", "render s (median, after compile)")),
+                                strict=True):
+        front_panel(ax, pts, key, floor=_flip(rows["exact_sh"]),
+                    floor_label=f"exact SH ({s['bands']} bands)")
+        ax.set_xlabel(label)
+        ax.set_title(f"{s['name']}: FLIP against {label.split(' ')[0]}")
+    axes[0].set_ylabel(f"FLIP vs reference ({res['error_size']}x{res['error_size']})")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=7,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    path = save_figure(fig, Path(f"{prefix}_fronts.png"), dpi=90)
+    return [path.name]
 
 
 def targets(rows, eq) -> list[dict]:
@@ -531,6 +702,35 @@ def scene_markdown(res: dict, a) -> str:
                      f" {fnum(e['render_ratio'], '.2f')} |")
         else:
             L.append(head + " none of the grids run | - | - | - | - | - |")
+    pl = res.get("placement") or {}
+    if pl:
+        names = list(dict.fromkeys(k for e in pl.values() for k in e["flip"]))
+        L += ["", "**Placement per model** (unweighted, FLIP at the probe count; the best "
+              "is run at every count beside the paper's isosurface placement):", "",
+              "| model | samples | " + " | ".join(names) + " | best |",
+              "|---|---:|" + "---:|" * len(names) + "---|"]
+        for m, e in pl.items():
+            L.append(f"| {m} | {e['count']} | " + " | ".join(
+                fnum(e["flip"].get(k), ".4f") for k in names) + f" | {e['best']} |")
+    wp = res.get("weight_pairs") or []
+    if wp:
+        L += ["", "**Weighted against unweighted** (`[fit] weights`; each pair: same model, "
+              "samples and placement; storage x interp: the dense grid of the fit's FLIP "
+              "on the dense front / the fit):", "",
+              "| fit | weights | FLIP unweighted | FLIP weighted | weighted / unweighted |"
+              " field rel RMS (u / w) | precompute s (u / w) | storage x interp (u / w) |",
+              "|---|---|---:|---:|---:|---|---|---|"]
+        for e in wp:
+            L.append(f"| {e['unweighted']} | {e['weights']} | {fnum(e['flip'][0], '.4f')} |"
+                     f" {fnum(e['flip'][1], '.4f')} | {fnum(e['flip_ratio'], '.3f')} |"
+                     f" {fnum(e['field_rel_rms'][0], '.3f')} /"
+                     f" {fnum(e['field_rel_rms'][1], '.3f')} |"
+                     f" {fnum(e['precompute_s'][0], '.2f')} /"
+                     f" {fnum(e['precompute_s'][1], '.2f')} |"
+                     f" {fnum(e['storage_ratio_interp'][0], '.3g')} /"
+                     f" {fnum(e['storage_ratio_interp'][1], '.3g')} |")
+    for png in res.get("plots", []):
+        L += ["", f"![Pareto fronts, {s['name']}]({png})"]
     L += ["", "**Targets** (measured in this run; at equal FLIP the interpolated figure is "
           "the measurement, the discrete match beside it; reached only by the former):", "",
           "| target | want | measured | reached | pair | discrete | discrete pair |",
@@ -556,7 +756,9 @@ def markdown(result: dict, a) -> str:
          f" ({m['backend']}); load average "
          f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "
          f"{' / '.join(f'{x:.1f}' for x in result['loadavg_end'])} at the end; "
-         f"{result['wall_s'] / 60:.1f} min.", "",
+         f"{result['wall_s'] / 60:.1f} min wall ("
+         + ", ".join(f"{k} {r['wall_s'] / 60:.1f} min" for k, r in result["scenes"].items()
+                     if "wall_s" in r) + ").", "",
          f"Paper (2006): storage {PAPER['storage_ratio']:.0f}x smaller (30 MB -> 28 kB), "
          f"precompute {PAPER['precompute_ratio']:.0f}x faster (47 min -> 55 s), render "
          f"{PAPER['render_ratio']:.0f}x faster than trilinear lookups in the dense grid.", ""]
@@ -571,16 +773,56 @@ def markdown(result: dict, a) -> str:
 # --------------------------------------------------------------------------------------
 
 
+def _sizes(text: str | None, quick: bool) -> dict[str, int]:
+    """``--size``: one int for every scene, or ``scene=int,...`` over `SIZES`."""
+    out = {k: SIZE_QUICK for k in SCENES} if quick else dict(SIZES)
+    if not text:
+        return out
+    try:
+        if "=" not in text:
+            return {k: int(text) for k in SCENES}
+        for item in text.split(","):
+            k, n = item.split("=")
+            if k.strip() not in SCENES:
+                raise ValueError(k)
+            out[k.strip()] = int(n)
+    except ValueError:
+        raise SystemExit(f"bench_paper: --size {text!r}: expected an int or scene=int,... "
+                         f"over {', '.join(SCENES)}") from None
+    return out
+
+
+def scene_config(key: str, q: bool):
+    """The config of scene ``key`` (full run, or ``q`` quick), or a reason it is skipped."""
+    rq = ["render.reference_directions=128", "visibility.directions=128"] if q else []
+    if key == "paper":
+        cfg = load_config(ROOT / "configs" / "paper.toml", rq)
+        return _with_resolution(cfg, [51, 43, 80]) if q else cfg  # quick: a quarter
+    path = WDAS if key == "wdas" else SMOKE
+    if not path.is_file():
+        return f"{path} absent (../shared/data)"
+    over = list(rq)
+    if key == "wdas":
+        over += ["scene.resolution=48"] if q else []
+    else:
+        over += [*SMOKE_OVERRIDES,
+                 f"scene.resolution={SMOKE_VOXELS_QUICK if q else SMOKE_VOXELS}"]
+    return load_config(ROOT / "configs" / "wdas_cloud.toml", over)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
-    p.add_argument("--scenes", default="paper,wdas", help="comma list of paper, wdas")
-    p.add_argument("--size", type=int,
-                   help="image size of every render time and every image error (default "
-                        "64; 24 quick; the paper's 256 costs tens of minutes per reference "
-                        "image on 2 cores)")
-    p.add_argument("--naive-max-nodes", type=int, default=4000,
-                   help="build the naive grid in full up to this many nodes (else extrapolate)")
+    p.add_argument("--scenes", default=None,
+                   help=f"comma list of {', '.join(SCENES)} (default all; paper with "
+                        "--quick)")
+    p.add_argument("--size", default=None,
+                   help="image size of every render time and every image error: an int, "
+                        "or scene=int,... (default " + ", ".join(
+                            f"{k} {n}" for k, n in SIZES.items()) + f"; {SIZE_QUICK} quick)")
+    p.add_argument("--naive-max-nodes", type=int, default=None,
+                   help="build the naive grid in full up to this many nodes, else "
+                        "extrapolate (4000; 0 quick: every naive build extrapolated)")
     p.add_argument("--naive-sample", type=int,
                    help="nodes the naive build is timed on when extrapolated (2048; 256 quick)")
     p.add_argument("--out", type=Path, default=None,
@@ -589,43 +831,45 @@ def main(argv=None):
     a = p.parse_args(argv)
     q = a.quick
     a.out = a.out or results_path("bench_paper", q)
-    a.size = a.size or (24 if q else 64)
-    a.error_size = a.size  # one size: errors are measured on the images that are timed
+    sizes = _sizes(a.size, q)
     a.repeats = 2 if q else REPEATS
-    a.probes = 500 if q else 2000
+    # Quick: one count for samples, probes and the naive subset, so that transfer_at
+    # compiles once for all of them (a shared shape); the fits of a model share theirs.
+    a.probes = 256 if q else 2000
     a.naive_sample = a.naive_sample or (256 if q else 2048)
+    a.naive_max_nodes = (0 if q else 4000) if a.naive_max_nodes is None else \
+        a.naive_max_nodes
     a.models = ["global", "local", "mls"]
+    a.counts = [256] if q else [250, 1000, 4000]
+    a.mls_counts = [256] if q else [1000]
+    a.placement_count = a.counts[0] if q else 1000
+    a.placements = list(PLACEMENTS)
+    a.weight_counts = [256] if q else [1000]  # the weighted pairs: at this count
+    a.weights = list(WEIGHTS)
+    ladder = [5, 20] if q else [5, 8, 12, 20, 40]  # and each config's grid
     t0 = time.perf_counter()
-    result = dict(machine=machine_facts(), quick=q, size=a.size, timed_size=a.size,
-                  error_size=a.size,
-                  paper=PAPER, targets=TARGETS, scenes={})
-    for key in a.scenes.split(","):
-        key = key.strip()
-        if key == "paper":
-            over = ["render.reference_directions=128", "visibility.directions=128"] if q else []
-            cfg = load_config(ROOT / "configs" / "paper.toml", over)
-            if q:  # a quarter of the paper's resolution per axis
-                cfg = _with_resolution(cfg, [51, 43, 80])
-            a.dense = [5, 10, 20] if q else [5, 10, 20, 40, 80]
-            a.dense_baseline = cfg.dense.resolution if not q else 20
-            a.counts = [100, 400] if q else [250, 1000, 4000]
-            a.mls_counts = [400] if q else [1000]
-        elif key == "wdas":
-            if not WDAS.is_file():
-                result["scenes"]["wdas"] = dict(skipped=f"{WDAS} absent (../shared/data)")
-                log(f"\n{WDAS} absent: Disney cloud skipped")
-                continue
-            over = ["scene.resolution=48", "render.reference_directions=128",
-                    "visibility.directions=128"] if q else []
-            cfg = load_config(ROOT / "configs" / "wdas_cloud.toml", over)
-            a.dense = [5, 10, 20] if q else [5, 10, 20, 40, 80]
-            a.dense_baseline = 20 if q else cfg.dense.resolution
-            a.counts = [100, 400] if q else [250, 1000, 4000]
-            a.mls_counts = [400] if q else [1000]
-        else:
-            p.error(f"--scenes: unknown scene {key!r}; expected paper or wdas")
+    result = dict(machine=machine_facts(), quick=q, sizes=sizes, paper=PAPER,
+                  targets=TARGETS, scenes={},
+                  note="one image size per scene for its every time and every error "
+                       "(timed_size = error_size in each scene)")
+    a.scenes = a.scenes or ("paper" if q else ",".join(SCENES))
+    keys = [k.strip() for k in a.scenes.split(",") if k.strip()]
+    for key in keys:
+        if key not in SCENES:
+            p.error(f"--scenes: unknown scene {key!r}; expected one of {', '.join(SCENES)}")
+    for key in keys:
+        cfg = scene_config(key, q)
+        if isinstance(cfg, str):
+            result["scenes"][key] = dict(skipped=cfg)
+            log(f"\n{key} skipped: {cfg}")
+            continue
+        a.size = sizes[key]
+        a.dense_baseline = 20 if q else cfg.dense.resolution
+        a.dense = sorted({*ladder, a.dense_baseline})
         sc = BenchScene(cfg, a.size, a.size)
-        result["scenes"][key] = bench_scene(sc, a)
+        res = bench_scene(sc, a)
+        res["plots"] = front_plots(res, a.out.with_name(f"{a.out.stem}_{key}"))
+        result["scenes"][key] = res
         result["loadavg_end"] = finish_facts(result["machine"])["loadavg_end"]
         result["wall_s"] = time.perf_counter() - t0
         write_json(a.out, result)  # after each scene, so a partial run leaves a record
@@ -636,6 +880,16 @@ def main(argv=None):
     write_text(a.out.with_suffix(".md"), md + "\n")
     print("\n" + md)
     log(f"\nwrote {a.out} and {a.out.with_suffix('.md')} in {result['wall_s'] / 60:.1f} min")
+
+
+def _with_fit(cfg, **fit):
+    """``cfg`` with ``[fit]`` keys replaced (validated again)."""
+    if all(getattr(cfg.fit, k) == v for k, v in fit.items()):
+        return cfg
+    d = config_to_dict(cfg)
+    d.pop("ablate", None)
+    d["fit"].update(fit)
+    return config_from_dict(d, source=cfg.source, base_dir=cfg.base_dir)
 
 
 def _with_resolution(cfg, res):

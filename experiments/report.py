@@ -347,14 +347,43 @@ def _flip(r):
     return (r.get("image") or {}).get("flip")
 
 
-def paper_sizes(d: dict) -> str:
-    s, e = d.get("timed_size", d.get("size")), d.get("error_size")
+def paper_sizes(d: dict, sc: dict | None = None) -> str:
+    """The image sizes of a bench_paper result (of scene ``sc``, else the run's)."""
+    src = sc if sc is not None and "timed_size" in sc else d
+    s, e = src.get("timed_size", src.get("size")), src.get("error_size")
     if s == e:
         return f"times and FLIP both at {s}x{s}" + (
             " (not the paper's 256x256: a reference image there costs tens of minutes on "
             "the shared 2-core CPU)" if s < 256 else "")
     return (f"times at {s}x{s} but FLIP at {e}x{e} (an older run: the sizes differ, see "
             "experiments/README.md)")
+
+
+def _scene_sizes(d: dict) -> str:
+    """Each measured scene's size (one per scene: every time and error at it)."""
+    per = [(s["scene"]["name"], s.get("timed_size"), s.get("error_size"))
+           for s in d.get("scenes", {}).values() if "rows" in s]
+    if not per or any(t is None for _, t, _ in per):
+        return paper_sizes(d)
+    if len({(t, e) for _, t, e in per}) == 1:
+        return paper_sizes(d, next(s for s in d["scenes"].values() if "rows" in s))
+    return "; ".join(f"{n}: {paper_sizes(d, dict(timed_size=t, error_size=e))}"
+                     for n, t, e in per)
+
+
+def _paper_fit(r: dict) -> bool:
+    """A fit at the paper's placement, unweighted (older results: every fit)."""
+    return r.get("strategy", "isosurface") == "isosurface" and \
+        r.get("weights", "none") == "none"
+
+
+def _fit_label(r: dict) -> str:
+    extra = [x for x in (None if r.get("strategy", "isosurface") == "isosurface"
+                         else f"{r['strategy']} placement",
+                         None if r.get("weights", "none") == "none"
+                         else f"{r['weights']}-weighted") if x]
+    return (f"{r['model']} degree {r.get('degree')}, {r['samples']} samples"
+            + (", " + ", ".join(extra) if extra else ""))
 
 
 def block_paper_table(_name) -> list[str]:
@@ -379,15 +408,14 @@ def block_paper_table(_name) -> list[str]:
                   f"dense_naive@{R}")]
         if dense[0][1] != b:
             pick.append((f"dense grid, {dense[0][0]} nodes on the long axis", dense[0][1]))
-    g = [k for k in fits if fits[k].get("model") == "global"]
+    g = [k for k in fits if fits[k].get("model") == "global" and _paper_fit(fits[k])]
     if g:
         k = min(g, key=lambda k: abs(math.log(fits[k]["samples"] / 1000)))
         pick.append((f"global cubic, {fits[k]['samples']} samples (the paper)", k))
     if fits:
         k = min(fits, key=lambda k: (_flip(fits[k]) or math.inf))
         r = fits[k]
-        pick.append((f"{r['model']} degree {r.get('degree')}, {r['samples']} samples "
-                     "(lowest FLIP of the fits)", k))
+        pick.append((_fit_label(r) + " (lowest FLIP of the fits)", k))
     pick.append(("exact SH (truncation floor)", "exact_sh"))
     out = []
     for label, k in pick:
@@ -402,7 +430,7 @@ def block_paper_table(_name) -> list[str]:
                     fnum(_flip(r), ".4f")])
     s = sc.get("scene", {})
     shape = "x".join(map(str, s.get("shape", [])))
-    return [f"{shape} sphere cloud, {s.get('bands')} SH bands; {paper_sizes(d)}; "
+    return [f"{shape} sphere cloud, {s.get('bands')} SH bands; {paper_sizes(d, sc)}; "
             "render s is the median of the compiled calls (min–max):", "",
             *table(["method", "storage", "precompute s", "render s", "FLIP"], out), "",
             floor_sentence(rows), "", source_line("bench_paper", d)]
@@ -482,11 +510,12 @@ def block_paper_targets(_name) -> list[str]:
             "whether it reaches the target.")
     skipped = [f"{k}: {s['skipped']}" for k, s in d.get("scenes", {}).items()
                if "skipped" in s]
-    if "wdas" not in d.get("scenes", {}):
-        skipped.append("the Disney cloud was not run for this result")
+    for key, what in (("wdas", "the Disney cloud"), ("smoke", "the smoke plume")):
+        if key not in d.get("scenes", {}) and (key == "wdas" or "sizes" in d):
+            skipped.append(f"{what} was not run for this result")
     return [*table(hdr, rows, "ll" + "r" * len(scenes)), "", note
             + (" Skipped: " + "; ".join(skipped) + "." if skipped else ""), "",
-            f"Sizes: {paper_sizes(d)}.", "", source_line("bench_paper", d)]
+            f"Sizes: {_scene_sizes(d)}.", "", source_line("bench_paper", d)]
 
 
 # --------------------------------------------------------------------------------------
