@@ -433,7 +433,55 @@ def block_paper_table(_name) -> list[str]:
     return [f"{shape} sphere cloud, {s.get('bands')} SH bands; {paper_sizes(d, sc)}; "
             "render s is the median of the compiled calls (min–max):", "",
             *table(["method", "storage", "precompute s", "render s", "FLIP"], out), "",
-            floor_sentence(rows), "", source_line("bench_paper", d)]
+            floor_sentence(rows), "", *_fronts_line(sc), source_line("bench_paper", d)]
+
+
+def _fronts_line(sc: dict) -> list[str]:
+    pngs = sc.get("plots") or []
+    if not pngs:
+        return []
+    return ["Pareto fronts (FLIP against storage, precompute and render): "
+            + ", ".join(f"`experiments/results/{x}`" for x in pngs) + ".", ""]
+
+
+def block_paper_fields(_name) -> list[str]:
+    """Per scene of bench_paper: the placement per model and the weighted/unweighted
+    pairs (FLIP, and the equal-FLIP storage ratio interpolated on the dense front)."""
+    path, d = result("bench_paper")
+    if d is None:
+        return missing("bench_paper")
+    L = []
+    for key, sc in d.get("scenes", {}).items():
+        if "skipped" in sc:
+            L += [f"{key}: skipped ({sc['skipped']}).", ""]
+            continue
+        pl, wp = sc.get("placement"), sc.get("weight_pairs")
+        if not pl and not wp:
+            continue
+        s = sc["scene"]
+        L += [f"{s['name']} ({'x'.join(map(str, s['shape']))}), {sc['timed_size']}x"
+              f"{sc['timed_size']}:", ""]
+        if pl:
+            names = list(dict.fromkeys(k for e in pl.values() for k in e["flip"]))
+            L += table(["model", "samples", *[f"FLIP {k}" for k in names], "best"],
+                       [[m, str(e["count"]), *[fnum(e["flip"].get(k), ".4f") for k in names],
+                         e["best"]] for m, e in pl.items()], "lr" + "r" * len(names) + "l")
+            L.append("")
+        if wp:
+            L += table(["fit", "weights", "FLIP unweighted", "FLIP weighted",
+                        "weighted / unweighted", "storage x interp (u / w)"],
+                       [[e["unweighted"], e["weights"], fnum(e["flip"][0], ".4f"),
+                         fnum(e["flip"][1], ".4f"), fnum(e["flip_ratio"], ".3f"),
+                         f"{fx(e['storage_ratio_interp'][0])} / "
+                         f"{fx(e['storage_ratio_interp'][1])}"] for e in wp], "llrrrr")
+            L.append("")
+        L += _fronts_line(sc)
+    if not L:
+        return ["(bench_paper.json predates the placement and weight measurements.)", "",
+                source_line("bench_paper", d)]
+    return [*L, "storage x interp: the dense grid of the fit's FLIP, interpolated log-log "
+            "on the dense front, over the fit (- when the front does not bracket it).", "",
+            source_line("bench_paper", d)]
 
 
 #: "At the bare-march floor" is said of a field only when its render measured within
@@ -766,6 +814,7 @@ BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
     "default_run": (block_default_run, ("default_metrics",)),
     "paper_table": (block_paper_table, ("bench_paper",)),
     "paper_targets": (block_paper_targets, ("bench_paper",)),
+    "paper_fields": (block_paper_fields, ("bench_paper",)),
     "mitsuba": (block_mitsuba, ("bench_vs_mitsuba",)),
     "mitsuba_full": (block_mitsuba_full, ("bench_vs_mitsuba",)),
     "render": (block_render, ("bench_render",)),

@@ -195,3 +195,23 @@ def test_stale_only_when_a_measured_module_changed(report, tmp_path, capsys):
     capsys.readouterr()
     assert report.main(["--check", "--files", str(md)]) == 0
     assert "flag: experiments/results/bench_render.json: stale" in capsys.readouterr().out
+
+
+def test_paper_fields_from_json(report, tmp_path):
+    """bench_paper's placement and weighted-pair table, from a small JSON."""
+    pair = dict(unweighted="local@1000", weighted="local@1000+views", weights="views",
+                flip=[0.02, 0.015], flip_ratio=0.75, storage_ratio_interp=[0.5, None])
+    scene = dict(scene=dict(name="cloud", shape=[8, 8, 8]), timed_size=64, error_size=64,
+                 placement=dict(local=dict(count=1000, best="density",
+                                           flip=dict(isosurface=0.02, density=0.018))),
+                 weight_pairs=[pair], plots=["bench_paper_cloud_fronts.png"])
+    _write(report, "bench_paper", dict(machine=_machine(), scenes=dict(
+        cloud=scene, smoke=dict(skipped="smoke1.vdb absent"))))
+    f = _markdown(tmp_path, "paper_fields")
+    assert report.main(["--files", str(f)]) == 0
+    text = f.read_text()
+    assert "cloud (8x8x8), 64x64:" in text
+    assert "| local | 1000 | 0.0200 | 0.0180 | density |" in text
+    assert "| local@1000 | views | 0.0200 | 0.0150 | 0.750 | 0.5x / - |" in text
+    assert "`experiments/results/bench_paper_cloud_fronts.png`" in text
+    assert "smoke: skipped (smoke1.vdb absent)." in text
