@@ -5,7 +5,7 @@ partition of unity and the global polynomial, each unweighted and importance-wei
 in float32 and float16 storage.
 
     python experiments/bench_fields.py            # default scene + Disney cloud (~10+ min)
-    python experiments/bench_fields.py --quick    # default scene, small (< 3 min idle)
+    python experiments/bench_fields.py --quick    # default scene at 32^3, small (< 3 min)
 
 Writes ``experiments/results/bench_fields.json`` and ``.md`` (``--quick``:
 ``bench_fields_quick.*``, git-ignored).
@@ -27,8 +27,10 @@ or at the grid nodes, dilated by one node and floored at `NODE_WEIGHT_FLOOR` (Tu
 from a grid); channel weights from the light's band energy (``light``).
 
 Equal error: the dense front (storage, FLIP) sorted by storage, interpolated log-log at
-each field's FLIP (`_common.first_crossing`); a field better than every dense grid run
-gets ``None`` and its ratio against the largest grid as a lower bound (``ratio_lower``).
+each field's FLIP (`_common.equal_error`); ``bracket`` says whether the grids run bracket
+the field: one better than every grid gets ``storage_ratio`` None and its ratio against
+the best grid as a lower bound (``storage_ratio_lower``), one no better than the
+coarsest (5-node) grid an upper bound (``storage_ratio_upper``).
 
 `field_image_rms` (views- and light-weighted, on the probes) and `field_rel_rms` are
 reported for every field, with their Spearman rank correlation with FLIP over all runs.
@@ -44,14 +46,15 @@ import numpy as np
 from _common import (
     REPEATS,
     ROOT,
+    equal_error,
     finish_facts,
-    first_crossing,
     fmt_bytes,
     fnum,
     image_error,
     log,
     machine_facts,
     results_path,
+    spearman,
     timed,
     write_json,
     write_text,
@@ -63,7 +66,7 @@ from shfit.dense import dense_grid_sweep, grid_points
 from shfit.experiment import RunSetup
 from shfit.fields import DenseGrid, Exact
 from shfit.sampling import place_samples
-from shfit.tucker import tucker_from_grid, tucker_from_samples
+from shfit.tucker import grid_shape, tucker_from_grid, tucker_from_samples
 from shfit.visibility import transfer_at
 from shfit.weights import (
     DEFAULT_VIEWS,
@@ -94,6 +97,8 @@ class Plan:
     sample_grid: int
     local_samples: int
     iterations: int
+    #: Config overrides (``section.key=value``) of the run: the quick plan's smaller scene.
+    overrides: tuple[str, ...] = ()
 
 
 FULL = Plan(size=96, dense_nodes=(5, 8, 12, 16, 24, 32, 48, 64), grid_nodes=64,
@@ -101,22 +106,19 @@ FULL = Plan(size=96, dense_nodes=(5, 8, 12, 16, 24, 32, 48, 64), grid_nodes=64,
             fp32_rank=(12, 12, 12, 8), sample_counts=(4000,),
             sample_ranks=((8, 8, 8, 6), (12, 12, 12, 8)), sample_grid=32,
             local_samples=4000, iterations=6)
-QUICK = Plan(size=48, dense_nodes=(5, 8, 16, 32), grid_nodes=32, ranks=((8, 8, 8, 6),),
-             fp32_rank=(8, 8, 8, 6), sample_counts=(2000,), sample_ranks=((8, 8, 8, 6),),
-             sample_grid=24, local_samples=2000, iterations=4)
+#: A smoke run (< 3 min on 2 cores): the default scene at 32^3 with 128 directions,
+#: 32^2 images, 500 probes; the same methods at small sizes, no float32 Tucker twin
+#: (``fp32_rank`` matches no rank).
+QUICK = Plan(size=32, dense_nodes=(5, 8, 16), grid_nodes=16, ranks=((6, 6, 6, 4),),
+             fp32_rank=(0, 0, 0, 0), sample_counts=(800,), sample_ranks=((6, 6, 6, 4),),
+             sample_grid=12, local_samples=800, iterations=2,
+             overrides=("scene.resolution=32", "visibility.directions=128",
+                        "render.reference_directions=128", "probes.count=500"))
 
 
 def _res(volume, longest):
-    shape = np.asarray(volume.shape, float)
-    return tuple(max(2, int(round(s * longest / shape.max()))) for s in shape)
-
-
-def _spearman(a, b):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if len(a) < 3:
-        return None
-    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
-    return float(np.corrcoef(ra, rb)[0, 1])
+    """Nodes per axis of a grid with ``longest`` on the box's long axis (cubic cells)."""
+    return grid_shape(volume.bbox_min, volume.bbox_max, longest)
 
 
 class Bench:
@@ -196,10 +198,11 @@ class Bench:
         s, p = self.setup, self.plan
         G = self.grid
         nodes = grid_points(self.volume, G.shape[:3]).reshape(-1, 3)
-        t0 = time.perf_counter()
-        w = point_weights(self.volume, nodes, "views", camera=s.camera).reshape(G.shape[:3])
-        w = dilate_nodes(w) + NODE_WEIGHT_FLOOR
-        w_s = time.perf_counter() - t0
+        # timed as every precompute here: one compiled call after the first
+        tw = timed(lambda: dilate_nodes(point_weights(self.volume, nodes, "views",
+                                                      camera=s.camera).reshape(G.shape[:3]))
+                   + NODE_WEIGHT_FLOOR, 1)
+        w, w_s = tw.result, tw.median_s
         variants = [("unweighted", {}, "float16"),
                     ("weighted", dict(weights=w, channel_weights=self.cw), "float16")]
         for rank in p.ranks:
@@ -220,9 +223,8 @@ class Bench:
                                                          **s.transfer_kw)))(
             place_samples("density", self.volume, count, seed=0)), 1)
         pts, vals = t.result
-        t0 = time.perf_counter()
-        w = point_weights(self.volume, pts, "views", camera=s.camera)
-        return pts, vals, t.median_s, w, time.perf_counter() - t0
+        tw = timed(lambda: point_weights(self.volume, pts, "views", camera=s.camera), 1)
+        return pts, vals, t.median_s, tw.result, tw.median_s
 
     def fitted(self):
         p = self.plan
@@ -265,26 +267,31 @@ class Bench:
 
     # -- summary
     def summary(self):
-        dense = sorted(((r["storage_bytes"], r["image"]["flip"], r["precompute_s"], k)
-                        for k, r in self.rows.items() if r["kind"] == "dense"))
-        front_storage = [(b, f) for b, f, _, _ in dense]
-        front_pre = sorted((pre, f) for _, f, pre, _ in dense)
-        largest = dense[-1]
+        dense = [r for r in self.rows.values() if r["kind"] == "dense"]
+        front_storage = [(r["storage_bytes"], r["image"]["flip"]) for r in dense]
+        front_pre = [(r["precompute_s"], r["image"]["flip"]) for r in dense]
         for r in self.rows.values():
             if r["kind"] == "dense":
                 continue
             f = r["image"]["flip"]
-            st, _ = first_crossing(front_storage, f)
-            pre, _ = first_crossing(front_pre, f)
-            r["dense_storage_at_flip"] = st
-            r["storage_ratio"] = None if st is None else st / r["storage_bytes"]
-            r["storage_ratio_lower"] = largest[0] / r["storage_bytes"] if st is None else None
-            r["dense_precompute_at_flip"] = pre
-            r["precompute_vs_dense"] = None if pre is None else r["precompute_s"] / pre
+            st, pre = equal_error(front_storage, f), equal_error(front_pre, f)
+            inside = st["bracket"] == "inside"
+            # bracket: inside (interpolated), coarser / finer (a bound; _common.BRACKETS)
+            r["bracket"] = st["bracket"]
+            r["dense_storage_at_flip"] = st["dense_at"] if inside else None
+            r["storage_ratio"] = st["dense_at"] / r["storage_bytes"] if inside else None
+            r["storage_ratio_lower"] = (st["dense_at"] / r["storage_bytes"]
+                                        if st["bracket"] == "finer" else None)
+            r["storage_ratio_upper"] = (st["dense_at"] / r["storage_bytes"]
+                                        if st["bracket"] == "coarser" else None)
+            r["dense_precompute_at_flip"] = pre["dense_at"]
+            r["precompute_bracket"] = pre["bracket"]
+            r["precompute_vs_dense"] = (None if not pre["dense_at"] else
+                                        r["precompute_s"] / pre["dense_at"])
         fields = [r for r in self.rows.values()]
         flips = [r["image"]["flip"] for r in fields]
-        corr = dict(field_image_rms=_spearman([r["field_image_rms"] for r in fields], flips),
-                    field_rel_rms=_spearman([r["field_rel_rms"] for r in fields], flips),
+        corr = dict(field_image_rms=spearman([r["field_image_rms"] for r in fields], flips),
+                    field_rel_rms=spearman([r["field_rel_rms"] for r in fields], flips),
                     runs=len(fields))
         fitted = {k: r for k, r in self.rows.items() if r["kind"] != "dense"}
         best = min(fitted, key=lambda k: fitted[k]["image"]["flip"])
@@ -323,7 +330,9 @@ def scene_markdown(name, res) -> str:
     for k, r in rows.items():
         ratio = fnum(r.get("storage_ratio"), ".1f")
         if r.get("storage_ratio_lower"):
-            ratio = f"> {r['storage_ratio_lower']:.1f}"
+            ratio = f">= {r['storage_ratio_lower']:.1f}"
+        if r.get("storage_ratio_upper"):
+            ratio = f"<= {r['storage_ratio_upper']:.1f}"
         lines.append(
             f"| {k} | {fmt_bytes(r['storage_bytes'])} | {r['image']['flip']:.4f} | "
             f"{r['precompute_s']:.2f} | {r['render_s'] * 1e3:.1f} | {r['render_vs_bare']:.2f} | "
@@ -365,7 +374,7 @@ def main(argv=None):
             continue
         log(f"{name} ({path.name})")
         t0 = time.perf_counter()
-        b = Bench(load_config(path), plan)
+        b = Bench(load_config(path, list(plan.overrides)), plan)
         b.reference()
         b.dense()
         b.tucker_grid()

@@ -1,13 +1,19 @@
 """Speed against error: sweeps, the render floor, visibility throughput, relighting.
 
-Run:  python experiments/bench_speed_error.py [--quick]
+Run:  python experiments/bench_speed_error.py [--quick] [--scene default|wdas|smoke]
 Out:  experiments/results/bench_speed_error.json (atomic), bench_speed_error.md, and
       bench_speed_error_{render,precompute,storage}.png (image error against render time,
-      precompute time and storage, one panel per light, Pareto front marked);
-      ``--quick`` writes bench_speed_error_quick.* instead.
+      precompute time and storage, one panel per light, the dense front and the Pareto
+      front of all fields drawn); ``--scene wdas`` / ``smoke`` write
+      bench_speed_error_wdas.* / _smoke.*; ``--quick`` adds ``_quick`` (git-ignored).
 
-Scene: the procedural sphere cloud of `configs/default.toml` (64^3; 32^3 with
-``--quick``), built by `shfit.experiment.RunSetup`. Lights (all lat-long skies):
+Scenes, built by `shfit.experiment.RunSetup`: the procedural sphere cloud of
+`configs/default.toml` (64^3; 32^3 with ``--quick``); the Disney cloud of
+`configs/wdas_cloud.toml` (``--scene wdas``: 126x154x86; resampled to 48 with
+``--quick``); OpenVDB's smoke plume ``../shared/data/smoke1.vdb`` through the same
+config (``--scene smoke``, `_common.smoke_overrides`: half floats, resampled to
+`SMOKE_VOXELS` on its long axis). A file scene that is absent is skipped (exit 0).
+Lights (all lat-long skies):
 
 - ``soft_sky``: the config's sky with no sun (low frequency: what 4 SH bands hold);
 - ``sun12``: the config's sky and its 12-degree sun lobe (power 4);
@@ -30,7 +36,20 @@ Sweeps (SH bands 4 unless stated):
   quadratics), MLS (linear, 32 neighbours);
 - polynomial degree: global 1..6 and local 1..3 at a fixed sample count;
 - SH bands 2, 3, 4, 6: exact SH, the dense grid and the global/local fits;
-- dense SH grids (swept build) at several resolutions: the baseline points.
+- placement per model: the paper's isosurface placement and density sampling
+  (`PLACEMENTS`) for global, local and MLS at one count; the best is recorded;
+- weighted against unweighted: ``[fit] weights = "views"`` (channel weights from the
+  sun12 light) beside ``"none"`` for global, local and MLS at their best placement and
+  for the Tucker fields;
+- Tucker fields in float16 (`TUCKER_RANKS`): factorised from the swept 64-node grid
+  (its sweep counted in their precompute) and fitted straight from the samples;
+- dense SH grids (swept build) with `DENSE_NODES` nodes on the long axis (cubic cells),
+  down to 5: the dense front every fit's FLIP is located on.
+
+Equal error (`equal_errors`, `_common.equal_error`): each fit's FLIP interpolated
+log-log on the dense front, for storage (dense / fit), precompute and render (fit /
+dense); a fit the front does not bracket is listed, its ratio a bound. Issue 11's
+targets (`FIELD_TARGETS`) are evaluated beside issue 7's (`_common.TARGETS`).
 
 Then, in the same run:
 
@@ -66,11 +85,13 @@ import numpy as np
 from _common import (
     REPEATS,
     RESULTS,
+    SMOKE,
     TARGETS,
     WDAS,
     BenchScene,
     bench_dense,
     bench_transfer,
+    equal_error,
     exact_images,
     finish_facts,
     fmt_bytes,
@@ -88,6 +109,7 @@ from _common import (
     reference_at,
     results_path,
     save_figure,
+    smoke_overrides,
     timed,
     write_json,
     write_text,
@@ -95,16 +117,37 @@ from _common import (
 
 from shfit import lighting, metrics, render
 from shfit.config import config_from_dict, config_to_dict, load_config
-from shfit.dense import dense_field
+from shfit.dense import dense_field, dense_grid_sweep
 from shfit.experiment import fit_model
 from shfit.fit import fit_polynomial
 from shfit.plots import pareto_front
 from shfit.sampling import density_samples
+from shfit.tucker import grid_shape
 from shfit.visibility import transfer_at
 
 ROOT = RESULTS.parents[1]
 #: The relighting pair: transfer images rendered once, relit from the first to the second.
 RELIGHT_FROM, RELIGHT_TO = "soft_sky", "sun12"
+SCENES = ("default", "wdas", "smoke")
+#: Voxels on the smoke plume's long axis (it is 111x222x112 in the file): 64 gives
+#: 32x32x64, a quarter of the sphere cloud's 64^3 (the full run's time fits a session).
+SMOKE_VOXELS, SMOKE_VOXELS_QUICK = 64, 32
+#: Sample placements measured per model: the paper's isosurface scheme and density
+#: sampling (the best of `shfit.sampling.STRATEGIES` in bench_sampling).
+PLACEMENTS = ("isosurface", "density")
+#: Dense fronts: nodes on the long axis, down to 5 so that every fit is bracketed.
+DENSE_NODES = (5, 6, 8, 12, 16, 24, 32, 48, 64)
+DENSE_NODES_QUICK = (5, 8, 16, 24)
+#: Tucker fields (float16 storage): ranks ``[r_x, r_y, r_z, r_sh]`` and the swept grid
+#: they factorise (nodes on the long axis); from samples, the grid of their factors.
+TUCKER_DTYPE = "float16"
+TUCKER_RANKS = ((8, 8, 8, 6), (12, 12, 12, 8))
+TUCKER_RANKS_QUICK = ((6, 6, 6, 4),)
+TUCKER_GRID, TUCKER_GRID_QUICK = 64, 16
+TUCKER_SAMPLE_GRID, TUCKER_SAMPLE_GRID_QUICK = 32, 12
+#: Issue 11's targets (each measured in this run; `field_targets`).
+FIELD_TARGETS = dict(flip_at=0.010, storage_ratio=20.0, flip_vs_exact_max=1.5,
+                     precompute_vs_dense_max=1.5, render_vs_bare_max=1.25)
 
 
 def with_overrides(cfg, **sections):
@@ -146,6 +189,7 @@ class Bench:
         self.probes = density_samples(v, a.probes, seed=1)
         self.probe_t = {}
         self.samples = {}
+        self.grids = {}
         self.rows: list[dict] = []
         self.samples_T = None
 
@@ -198,6 +242,7 @@ class Bench:
         return row
 
     def sample_set(self, count, bands, strategy=None):
+        strategy = strategy or self.sc.cfg.sampling.strategy
         key = (count, bands, strategy)
         if key not in self.samples:
             sc = self.sc
@@ -211,35 +256,80 @@ class Bench:
             self.samples[key] = (*t.result, t.median_s, t.compile_s)
         return self.samples[key]
 
-    def fitted(self, model, count, bands=4, degree=None, sweep="", strategy=None):
+    def swept_grid(self, nodes, bands):
+        """The swept SH grid a Tucker field factorises (built once; timed)."""
+        key = (nodes, bands)
+        if key not in self.grids:
+            sc = self.sc
+            res = grid_shape(sc.volume.bbox_min, sc.volume.bbox_max, nodes)
+            t = timed(lambda: dense_grid_sweep(sc.volume, res, bands, **sc.tkw), repeats=0)
+            self.grids[key] = (t.result, t.median_s, t.compile_s)
+        return self.grids[key]
+
+    def fitted(self, model, count, bands=4, degree=None, sweep="", strategy=None,
+               weights="none", rank=None, grid_nodes=None):
+        """One `shfit.experiment.fit_model` field, measured. ``weights`` is ``[fit]
+        weights`` (with ``"views"``, ``channel_weights = "light"`` of the ``sun12``
+        light: it changes Tucker fields only); Tucker fields are stored in float16
+        (``rank``, ``grid_nodes``: ``[fit] rank``, ``grid_resolution``)."""
         sc = self.sc
-        fitc = {}
+        fitc = dict(weights=weights,
+                    channel_weights="uniform" if weights == "none" else "light")
         if degree is not None:
-            fitc = {{"global": "degree", "local": "local_degree",
-                     "mls": "mls_degree"}[model]: degree}
-        cfg = with_overrides(sc.cfg, fit=fitc) if fitc else sc.cfg
+            fitc[{"global": "degree", "local": "local_degree", "mls": "mls_degree"}[model]] \
+                = degree
+        tucker = model in ("tucker", "tucker_samples")
+        if tucker:
+            fitc.update(rank=list(rank), grid_resolution=grid_nodes,
+                        storage_dtype=TUCKER_DTYPE)
+        cfg = with_overrides(sc.cfg, fit=fitc)
+        light_sh = lighting.project_sh(self.envs["sun12"], bands)
+        wtag = "" if weights == "none" else f" w:{weights}"
+        if model == "tucker":  # from the swept grid: no samples
+            grid, g_s, g_c = self.swept_grid(grid_nodes, bands)
+            t = timed(lambda: fit_model(model, cfg, None, None, sc.volume, camera=sc.cam,
+                                        light_sh=light_sh, grid=grid), repeats=0)
+            field, f_s, f_c = t.result, t.median_s, t.compile_s
+            tag = "x".join(map(str, rank))
+            return self.measure(field, bands, label=f"tucker r{tag} g{grid_nodes}{wtag}",
+                                kind="fitted", model=model, rank=list(rank),
+                                grid_nodes=grid_nodes, weights=weights,
+                                storage_dtype=TUCKER_DTYPE, sweep=sweep,
+                                precompute_s=g_s + f_s, grid_s=g_s, fit_s=f_s,
+                                precompute_compile_s=g_c + f_c), field
         pts, vals, s_s, s_c = self.sample_set(count, bands, strategy)
         strategy = strategy or cfg.sampling.strategy
-        tag = "" if strategy == "isosurface" else f" {strategy}"
-        t = timed(lambda: fit_model(model, cfg, pts, vals, sc.volume), repeats=0)
+        t = timed(lambda: fit_model(model, cfg, pts, vals, sc.volume, camera=sc.cam,
+                                    light_sh=light_sh), repeats=0)
         field, f_s, f_c = t.result, t.median_s, t.compile_s
-        deg = {"global": cfg.fit.degree, "local": cfg.fit.local_degree,
-               "mls": cfg.fit.mls_degree}[model]
+        if tucker:
+            label = f"tucker_samples r{'x'.join(map(str, rank))} g{grid_nodes} n{count}"
+            info = dict(rank=list(rank), grid_nodes=grid_nodes, storage_dtype=TUCKER_DTYPE)
+            deg = None
+        else:
+            deg = {"global": cfg.fit.degree, "local": cfg.fit.local_degree,
+                   "mls": cfg.fit.mls_degree}[model]
+            label = f"{model} d{deg} n{count}"
+            info = {}
         return self.measure(field, bands, slow=model in self.a.slow_models,
-                            label=f"{model} d{deg} n{count} L{bands}{tag}",
+                            label=f"{label} L{bands} {strategy}{wtag}",
                             kind="fitted", model=model, samples=count, degree=deg,
-                            strategy=strategy,
+                            strategy=strategy, weights=weights, **info,
                             sweep=sweep, precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
                             precompute_compile_s=s_c + f_c), field
 
     def dense(self, R, bands=4, sweep="dense"):
+        """The swept dense grid with ``R`` nodes on the box's long axis (the others in
+        proportion: cubic cells, `shfit.tucker.grid_shape`)."""
         sc = self.sc
-        t = timed(lambda: dense_field(sc.volume, R, bands, method="sweep", **sc.tkw),
+        res = grid_shape(sc.volume.bbox_min, sc.volume.bbox_max, R)
+        t = timed(lambda: dense_field(sc.volume, res, bands, method="sweep", **sc.tkw),
                   repeats=0)
         field, pre, pre_c = t.result, t.median_s, t.compile_s
-        return self.measure(field, bands, label=f"dense {R}^3 L{bands}", kind="dense",
-                            model="dense", resolution=R, sweep=sweep, precompute_s=pre,
-                            precompute_compile_s=pre_c), field
+        return self.measure(field, bands, label=f"dense {R} ({'x'.join(map(str, res))}) "
+                                                f"L{bands}",
+                            kind="dense", model="dense", resolution=R, grid=list(res),
+                            sweep=sweep, precompute_s=pre, precompute_compile_s=pre_c), field
 
     def exact(self, bands):
         t = exact_images(self.sc, bands)
@@ -376,6 +466,10 @@ def mitsuba_compare(sc, cam, env, flip_target, relight_s, fresh_s, ti_s, a) -> d
 
 
 def plots(rows, out_prefix: Path, light_names):
+    """FLIP against render time, precompute and storage, one panel per light (4 bands):
+    every field by model (filled: unweighted; hollow: ``views``-weighted; triangles: the
+    paper's isosurface placement), the dense front as a line through its grids, the
+    Pareto front of all fields, and the exact-SH floor."""
     # matplotlib is slow to import (a second or more): only when plotting.
     import matplotlib
 
@@ -383,23 +477,35 @@ def plots(rows, out_prefix: Path, light_names):
     import matplotlib.pyplot as plt
 
     colors = dict(global_="tab:blue", local="tab:green", mls="tab:purple", dense="tab:red",
-                  exact_sh="k")
+                  tucker="tab:brown", tucker_samples="tab:olive")
     paths = []
     for xkey, xlabel in (("render_s", "render time s (after compile)"),
                          ("precompute_s", "precompute time s"),
                          ("storage_bytes", "storage bytes")):
-        fig, axes = plt.subplots(1, len(light_names), figsize=(5 * len(light_names), 4),
+        fig, axes = plt.subplots(1, len(light_names), figsize=(5 * len(light_names) + 2, 4.5),
                                  squeeze=False)
         for ax, ln in zip(axes[0], light_names, strict=True):
             pts = [(r[xkey], r["image"][ln]["flip"], r) for r in rows
                    if r.get(xkey) not in (None, 0) and r["kind"] in ("fitted", "dense")
                    and r["bands"] == 4]
-            for model in ("global", "local", "mls", "dense"):
-                sel = [(x, y) for x, y, r in pts if r["model"] == model]
-                if sel:
-                    x, y = zip(*sel, strict=True)
-                    ax.scatter(x, y, s=18, label=model, alpha=0.8,
-                               color=colors["global_" if model == "global" else model])
+            for model in ("global", "local", "mls", "tucker", "tucker_samples"):
+                for weighted in (False, True):
+                    for iso in (False, True):
+                        sel = [(x, y) for x, y, r in pts if r["model"] == model
+                               and (r.get("weights", "none") != "none") == weighted
+                               and (r.get("strategy") == "isosurface") == iso]
+                        if not sel:
+                            continue
+                        x, y = zip(*sel, strict=True)
+                        c = colors["global_" if model == "global" else model]
+                        ax.scatter(x, y, s=22, alpha=0.85, marker="^" if iso else "o",
+                                   facecolors="none" if weighted else c, edgecolors=c,
+                                   label=model + (" weighted" if weighted else "")
+                                   + (" isosurface" if iso else ""))
+            dense = sorted((x, y) for x, y, r in pts if r["model"] == "dense")
+            if dense:
+                x, y = zip(*dense, strict=True)
+                ax.plot(x, y, "s-", ms=4, color=colors["dense"], lw=1, label="dense front")
             if pts:
                 xs, ys = np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
                 f = pareto_front(xs, ys)
@@ -409,17 +515,117 @@ def plots(rows, out_prefix: Path, light_names):
             if ex:
                 ax.axhline(ex[0]["image"][ln]["flip"], color="k", ls="--", lw=1,
                            label="exact SH (4 bands)")
+            ax.axhline(FIELD_TARGETS["flip_at"], color="grey", ls=":", lw=1,
+                       label=f"FLIP {FIELD_TARGETS['flip_at']:g}")
             ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_xlabel(xlabel)
             ax.set_ylabel("FLIP vs reference")
             ax.set_title(f"{ln} (4 SH bands)")
             ax.grid(True, which="both", alpha=0.3)
-        axes[0][0].legend(fontsize=7)
+        axes[0][-1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
         fig.tight_layout()
         path = save_figure(fig, Path(f"{out_prefix}_{xkey.split('_')[0]}.png"), dpi=100)
         paths.append(path.name)
     return paths
+
+
+def _mean_flip(r, light_names) -> float:
+    return float(np.mean([r["image"][ln]["flip"] for ln in light_names]))
+
+
+def best_placements(rows, light_names) -> dict:
+    """Per model, the placement (of `PLACEMENTS`) whose unweighted 4-band fit at the
+    placement sweep's count has the lowest FLIP averaged over the lights."""
+    out = {}
+    for model in ("global", "local", "mls"):
+        place = [r for r in rows if r["model"] == model and r.get("sweep") == "placement"]
+        if not place:
+            continue
+        n = place[0]["samples"]
+        cand = [r for r in rows if r["model"] == model and r["samples"] == n
+                and r.get("sweep") in ("samples", "placement") and r["bands"] == 4
+                and r.get("weights", "none") == "none"]
+        out[model] = min(cand, key=lambda r: _mean_flip(r, light_names))["strategy"]
+    return out
+
+
+#: What each equal-error ratio is: (row key, dense cost over the field's (storage) or
+#: the field's over the dense grid's (times)).
+EQUAL_ERROR_KEYS = (("storage", "storage_bytes", True), ("precompute", "precompute_s", False),
+                    ("render", "render_s", False))
+
+
+def equal_errors(rows, light_names) -> list[dict]:
+    """Each 4-band fit's equal-FLIP costs on the dense front (`_common.equal_error`,
+    interpolated log-log), per light, stored in ``row["equal_error"][light]``: for
+    storage ``ratio`` = dense / field, for precompute and render field / dense; with
+    ``bracket`` ``inside`` the ratio is interpolated, otherwise it is a bound (``coarser``:
+    storage ratio at most, time ratios at least; ``finer``: the reverse). Returns the
+    fits (and lights) the storage front does not bracket."""
+    dense = [r for r in rows if r["kind"] == "dense" and r["bands"] == 4]
+    out = []
+    for r in rows:
+        if r["kind"] != "fitted" or r["bands"] != 4:
+            continue
+        r["equal_error"] = {}
+        for ln in light_names:
+            f = r["image"][ln]["flip"]
+            e = {}
+            for name, key, dense_over in EQUAL_ERROR_KEYS:
+                q = equal_error([(d.get(key), d["image"][ln]["flip"]) for d in dense], f)
+                mine = r.get(key)
+                q["ratio"] = (ratio(q["dense_at"], mine) if dense_over
+                              else ratio(mine, q["dense_at"]))
+                e[name] = q
+            r["equal_error"][ln] = e
+            if e["storage"]["bracket"] != "inside":
+                out.append(dict(label=r["label"], light=ln, flip=f,
+                                bracket=e["storage"]["bracket"]))
+    return out
+
+
+def placement_table(rows, light_names) -> list[dict]:
+    """The placement sweep side by side: per model, FLIP under each light for each
+    placement at one count (unweighted, 4 bands)."""
+    out = []
+    for model in ("global", "local", "mls"):
+        place = [r for r in rows if r["model"] == model and r.get("sweep") == "placement"]
+        if not place:
+            continue
+        n = place[0]["samples"]
+        by = {r["strategy"]: r for r in rows if r["model"] == model and r["samples"] == n
+              and r.get("sweep") in ("samples", "placement") and r["bands"] == 4
+              and r.get("weights", "none") == "none"}
+        out.append(dict(model=model, samples=n, flip={
+            s: {ln: by[s]["image"][ln]["flip"] for ln in light_names} for s in by},
+            labels={s: by[s]["label"] for s in by}))
+    return out
+
+
+def weight_pairs(rows, light_names) -> list[dict]:
+    """Each weighted fit beside its unweighted twin (same model, count, placement,
+    rank): FLIP, storage ratio at equal FLIP and precompute, per light."""
+    out = []
+    for w in rows:
+        if w.get("weights", "none") == "none" or w["bands"] != 4:
+            continue
+        twin = [r for r in rows if r is not w and r["model"] == w["model"]
+                and r.get("weights", "none") == "none" and r["bands"] == 4
+                and r.get("samples") == w.get("samples") and r.get("degree") == w.get("degree")
+                and r.get("strategy") == w.get("strategy") and r.get("rank") == w.get("rank")
+                and r.get("grid_nodes") == w.get("grid_nodes")]
+        if not twin:
+            continue
+        u = twin[0]
+        out.append(dict(unweighted=u["label"], weighted=w["label"], weights=w["weights"],
+                        precompute_s=[u["precompute_s"], w["precompute_s"]],
+                        flip={ln: [u["image"][ln]["flip"], w["image"][ln]["flip"]]
+                              for ln in light_names},
+                        storage_ratio={ln: [u["equal_error"][ln]["storage"]["ratio"],
+                                            w["equal_error"][ln]["storage"]["ratio"]]
+                                       for ln in light_names}))
+    return out
 
 
 def where_it_loses(rows, light_names) -> list[str]:
@@ -474,7 +680,7 @@ def markdown(res, a) -> str:
     names = res["lights"]
     L = ["# Speed against error", "",
          f"`python experiments/bench_speed_error.py{' --quick' if a.quick else ''}"
-         f"{' --scene wdas' if a.scene == 'wdas' else ''}` on "
+         f"{'' if a.scene == 'default' else ' --scene ' + a.scene}` on "
          f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}; load average "
          f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "
          f"{' / '.join(f'{x:.1f}' for x in res['loadavg_end'])} at the end; "
@@ -496,6 +702,7 @@ def markdown(res, a) -> str:
     L += ["", "\\* render timed at the error size and scaled by the shaded samples (MLS "
           "evaluates slowly).", "", "Where it loses and where it wins (measured):", ""]
     L += [f"- {s}" for s in res["statements"]]
+    L += equal_error_markdown(res)
     fl = res["render_floor"]["rows"]
     L += ["", f"## Render against its floor ({res['render_floor']['size']}^2, same view, "
           f"{res['render_floor']['note']})", "",
@@ -544,6 +751,75 @@ def markdown(res, a) -> str:
     return "\n".join(L)
 
 
+def _bounded(q, fmt=".3g", dense_over=True) -> str:
+    """An equal-error ratio with its bound: ``<=`` / ``>=`` where the front does not
+    bracket the field (`equal_errors`)."""
+    v = fnum(q.get("ratio"), fmt)
+    if q.get("bracket") == "coarser":
+        return ("<= " if dense_over else ">= ") + v
+    if q.get("bracket") == "finer":
+        return (">= " if dense_over else "<= ") + v
+    return v
+
+
+def equal_error_markdown(res) -> list[str]:
+    names = res["lights"]
+    rows = [r for r in res["rows"] if r["kind"] == "fitted" and r["bands"] == 4]
+    L = ["", "## Equal error on the dense front (4 bands)", "",
+         "Each fit's FLIP located on the dense front (swept grids of "
+         + ", ".join(str(r["resolution"]) for r in res["rows"]
+                     if r["kind"] == "dense" and r["bands"] == 4)
+         + " nodes on the long axis), interpolated log-log (`_common.equal_error`): "
+         "storage = dense / field, precompute and render = field / dense grid of equal "
+         "FLIP. `<=` / `>=` mark bounds where the front does not bracket the fit "
+         "(coarser: no better than the 5-node grid; finer: better than every grid).", ""]
+    for ln in names:
+        L += [f"### {ln}", "",
+              "| field | FLIP | storage | dense storage at FLIP | storage ratio | "
+              "precompute ratio | render ratio | bracket |",
+              "|---|---:|---:|---:|---:|---:|---:|---|"]
+        for r in sorted(rows, key=lambda r: r["image"][ln]["flip"]):
+            e = r["equal_error"][ln]
+            at = e["storage"]["dense_at"]
+            L.append(f"| {r['label']} | {r['image'][ln]['flip']:.4f} | "
+                     f"{fmt_bytes(r['storage_bytes'])} | "
+                     f"{fmt_bytes(None if at is None else int(at))} | "
+                     f"{_bounded(e['storage'])} | "
+                     f"{_bounded(e['precompute'], dense_over=False)} | "
+                     f"{_bounded(e['render'], dense_over=False)} | "
+                     f"{e['storage']['bracket']} |")
+        L.append("")
+    ub = res.get("unbracketed", [])
+    L += ["### Bracketing", "",
+          ("Every fit is bracketed by the dense front under every light." if not ub else
+           f"{len(ub)} (fit, light) pairs the dense front does not bracket: "
+           + "; ".join(f"{u['label']} under {u['light']} (FLIP {u['flip']:.4f}, "
+                       f"{u['bracket']})" for u in ub) + "."), ""]
+    L += ["## Placement per model (unweighted, 4 bands)", "",
+          "Best placement (lowest FLIP averaged over the lights): "
+          + ", ".join(f"{m} {s}" for m, s in res["best_placement"].items()) + ".", "",
+          "| model | samples | placement | " + " | ".join(f"FLIP {n}" for n in names) + " |",
+          "|---|---:|---|" + "---:|" * len(names)]
+    for p in res["placement"]:
+        for st, fl in p["flip"].items():
+            L.append(f"| {p['model']} | {p['samples']} | {st} | "
+                     + " | ".join(f"{fl[n]:.4f}" for n in names) + " |")
+    L += ["", "## Weighted against unweighted (`[fit] weights = \"views\"`, "
+          "channel weights from the sun12 light)", "",
+          "| unweighted -> weighted | precompute s | "
+          + " | ".join(f"FLIP {n}" for n in names) + " | "
+          + " | ".join(f"storage ratio {n}" for n in names) + " |",
+          "|---|---:|" + "---:|" * (2 * len(names))]
+    for w in res["weight_pairs"]:
+        L.append(f"| {w['unweighted']} -> {w['weights']} | "
+                 f"{w['precompute_s'][0]:.2f} -> {w['precompute_s'][1]:.2f} | "
+                 + " | ".join(f"{w['flip'][n][0]:.4f} -> {w['flip'][n][1]:.4f}"
+                              for n in names) + " | "
+                 + " | ".join(f"{fnum(w['storage_ratio'][n][0])} -> "
+                              f"{fnum(w['storage_ratio'][n][1])}" for n in names) + " |")
+    return L
+
+
 def targets(res) -> list[dict]:
     out = []
     fl = res["render_floor"]["rows"]
@@ -588,6 +864,64 @@ def targets(res) -> list[dict]:
     return out
 
 
+def field_targets(res) -> list[dict]:
+    """Issue 11's targets under each light, from this run's rows (4 bands): a field at
+    FLIP <= 0.010; the largest storage ratio at equal FLIP among the fields the dense
+    front brackets (at FLIP <= 0.010 when any is); that field's precompute against the
+    swept dense build of equal FLIP; the best field's FLIP against exact SH; a Tucker
+    field's render against the bare march (the render floor)."""
+    T = FIELD_TARGETS
+    rows = res["rows"]
+    fits = [r for r in rows if r["kind"] == "fitted" and r["bands"] == 4]
+    ex = next((r for r in rows if r["kind"] == "exact_sh" and r["bands"] == 4), None)
+    out = []
+    if not fits:
+        return out
+    for ln in res["lights"]:
+        fl = {id(r): r["image"][ln]["flip"] for r in fits}
+        best = min(fits, key=lambda r: fl[id(r)])
+        ok = [r for r in fits if fl[id(r)] <= T["flip_at"]]
+        out.append(dict(target=f"{ln}: best field FLIP ({best['label']}; "
+                               f"{len(ok)} fields at <= {T['flip_at']:g})",
+                        want=f"<= {T['flip_at']:g}", measured=fl[id(best)],
+                        reached=bool(ok)))
+        inside = [r for r in fits if r["equal_error"][ln]["storage"]["bracket"] == "inside"]
+        pool = [r for r in inside if fl[id(r)] <= T["flip_at"]] or inside
+        if pool:
+            b = max(pool, key=lambda r: r["equal_error"][ln]["storage"]["ratio"])
+            e = b["equal_error"][ln]
+            at = fl[id(b)] <= T["flip_at"]
+            v = e["storage"]["ratio"]
+            out.append(dict(target=f"{ln}: storage, dense at equal FLIP / field "
+                                   f"({b['label']}, FLIP {fl[id(b)]:.4f}"
+                                   + ("" if at else f"; none at <= {T['flip_at']:g}") + ")",
+                            want=f">= {T['storage_ratio']:g}x", measured=v,
+                            reached=bool(at and v >= T["storage_ratio"])))
+            p = e["precompute"]
+            bound = {"inside": "", "coarser": " (a lower bound: coarser than every grid)",
+                     "finer": " (an upper bound: finer than every grid)"}[p["bracket"]]
+            out.append(dict(target=f"{ln}: precompute, that field / swept dense at equal "
+                                   f"FLIP{bound}",
+                            want=f"<= {T['precompute_vs_dense_max']:g}x",
+                            measured=p["ratio"],
+                            reached=bool(at and p["ratio"] is not None
+                                         and p["ratio"] <= T["precompute_vs_dense_max"]
+                                         and p["bracket"] != "coarser")))
+        if ex:
+            v = ratio(fl[id(best)], ex["image"][ln]["flip"])
+            out.append(dict(target=f"{ln}: best field FLIP / exact-SH FLIP",
+                            want=f"<= {T['flip_vs_exact_max']:g}x", measured=v,
+                            reached=bool(v <= T["flip_vs_exact_max"])))
+    fl = res["render_floor"]["rows"]
+    for k, v in fl.items():
+        if k.startswith("tucker"):
+            out.append(dict(target=f"render: {k} / bare march ({res['render_floor']['size']}"
+                                   "^2)", want=f"<= {T['render_vs_bare_max']:g}x",
+                            measured=v["x_bare"],
+                            reached=bool(v["x_bare"] <= T["render_vs_bare_max"])))
+    return out
+
+
 # --------------------------------------------------------------------------------------
 
 
@@ -598,11 +932,13 @@ def main(argv=None):
                    "image error, and of the errors (default 64; 24 quick)")
     p.add_argument("--floor-size", type=int, help="size of the render-floor timings, which "
                    "report no image error (default 256; 64 quick)")
-    p.add_argument("--scene", default="default", choices=("default", "wdas"),
+    p.add_argument("--scene", default="default", choices=SCENES,
                    help="default: configs/default.toml's sphere cloud; wdas: the Disney "
-                        "cloud of configs/wdas_cloud.toml (needs ../shared/data)")
+                        "cloud of configs/wdas_cloud.toml; smoke: OpenVDB's smoke1.vdb "
+                        "through the Disney config (both need ../shared/data)")
     p.add_argument("--out", type=Path,
-                   help="default results/bench_speed_error.json (_wdas.json for --scene wdas)")
+                   help="default results/bench_speed_error.json (_wdas.json / _smoke.json "
+                        "for --scene wdas / smoke)")
     a = p.parse_args(argv)
     q = a.quick
     a.size = a.size or (24 if q else 64)
@@ -611,25 +947,31 @@ def main(argv=None):
     a.probes = 500 if q else 2000
     a.relight_size = a.size
     a.repeats = 2 if q else REPEATS
-    a.spps = [1, 2, 4, 8, 16, 32, 64] if q else [1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
+    a.spps = [1, 4, 16, 64] if q else [1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
     t0 = time.perf_counter()
     over = ["scene.resolution=32", "render.reference_directions=128",
             "visibility.directions=128"] if q else []
-    if a.scene == "wdas":
-        if not WDAS.is_file():
-            p.error(f"--scene wdas: {WDAS} absent (../shared/data)")
-        over = ["scene.resolution=48", *over[1:]] if q else []
-        cfg = load_config(ROOT / "configs" / "wdas_cloud.toml", over)
+    if a.scene in ("wdas", "smoke"):
+        path = WDAS if a.scene == "wdas" else SMOKE
+        if not path.is_file():
+            log(f"--scene {a.scene}: {path} is absent (../shared/data): skipped")
+            return 0
+        scene = ([] if a.scene == "wdas" else
+                 smoke_overrides(SMOKE_VOXELS_QUICK if q else SMOKE_VOXELS))
+        if q and a.scene == "wdas":
+            scene = ["scene.resolution=48"]
+        cfg = load_config(ROOT / "configs" / "wdas_cloud.toml", scene + over[1:])
     else:
         cfg = load_config(ROOT / "configs" / "default.toml", over)
-    a.out = a.out or results_path("bench_speed_error" + ("_wdas" if a.scene == "wdas"
-                                                         else ""), q)
+    a.out = a.out or results_path("bench_speed_error" + ("" if a.scene == "default" else
+                                                         f"_{a.scene}"), q)
     sc = BenchScene(cfg, a.size, a.size)
     envs = lights(cfg)
     log(f"== {sc.name} {sc.volume.shape}; render {a.size}^2, error {a.error_size}^2")
     res = dict(machine=machine_facts(), quick=q, size=a.size, timed_size=a.size,
-               error_size=a.size, floor_size=a.floor_size,
-               scene=sc.facts(), lights=list(envs), targets_wanted=TARGETS)
+               error_size=a.size, floor_size=a.floor_size, scene_option=a.scene,
+               scene=sc.facts(), lights=list(envs), targets_wanted=TARGETS,
+               field_targets_wanted=FIELD_TARGETS)
     b = Bench(sc, envs, a)
     res["references"] = b.ref_s
 
@@ -637,6 +979,8 @@ def main(argv=None):
     mls_counts = [400] if q else [1000, 4000]
     a.slow_models = ()  # every render is timed at the error size (no scaling)
     nfix = 400 if q else 2000
+    nmls = mls_counts[0]
+    own = cfg.sampling.strategy
     keep = {}
     for n in counts:
         for model in ("global", "local", "mls"):
@@ -645,13 +989,36 @@ def main(argv=None):
             _, f = b.fitted(model, n, sweep="samples")
             if n == nfix and model in ("global", "local"):
                 keep[f"{model}@{n}"] = (f, 4)
-    for d in ([1, 2, 4] if q else [1, 2, 4, 5, 6]):
+    for d in ([2] if q else [1, 2, 4, 5, 6]):
         b.fitted("global", nfix, degree=d, sweep="degree")
-    for d in ([1] if q else [1, 3]):
+    for d in ([] if q else [1, 3]):
         b.fitted("local", nfix, degree=d, sweep="degree")
-    for model in ("global", "local"):  # placement: the paper's isosurface vs density
-        b.fitted(model, nfix, sweep="strategy", strategy="density")
-    dres = [8, 16] if q else [8, 12, 16, 24, 32, 48]
+    # Placement per model: the paper's isosurface placement beside density sampling,
+    # at the model's fixed count (the config's own strategy is already in the sweep).
+    for model, n in (("global", nfix), ("local", nfix), ("mls", nmls)):
+        for strategy in PLACEMENTS:
+            if strategy != own:
+                b.fitted(model, n, sweep="placement", strategy=strategy)
+    best_place = best_placements(b.rows, list(envs))
+    # Weighted / unweighted pairs: [fit] weights = "views" at each model's best placement
+    # (its unweighted twin is already measured).
+    for model, n in (("global", nfix), ("local", nfix), ("mls", nmls)):
+        b.fitted(model, n, sweep="weights", strategy=best_place[model], weights="views")
+    # Tucker: factorised from the swept grid (its sweep counted in the precompute) and
+    # fitted straight from the samples; each unweighted and weighted.
+    tk_nodes = TUCKER_GRID_QUICK if q else TUCKER_GRID
+    for rank in (TUCKER_RANKS_QUICK if q else TUCKER_RANKS):
+        for w in ("none", "views"):
+            _, f = b.fitted("tucker", None, sweep="tucker", weights=w, rank=rank,
+                            grid_nodes=tk_nodes)
+            if w == "none" and rank == (TUCKER_RANKS_QUICK if q else TUCKER_RANKS)[-1]:
+                keep[f"tucker@{'x'.join(map(str, rank))}"] = (f, 4)
+    ts_rank = TUCKER_RANKS_QUICK[-1] if q else TUCKER_RANKS[-1]
+    for w in ("none", "views"):
+        b.fitted("tucker_samples", nfix, sweep="tucker", strategy=best_place["local"],
+                 weights=w, rank=ts_rank,
+                 grid_nodes=TUCKER_SAMPLE_GRID_QUICK if q else TUCKER_SAMPLE_GRID)
+    dres = DENSE_NODES_QUICK if q else DENSE_NODES
     for R in dres:
         _, f = b.dense(R)
         if R == (16 if q else 32):
@@ -662,8 +1029,12 @@ def main(argv=None):
             b.dense(16 if q else 32, bands=L, sweep="bands")
             b.fitted("global", nfix, bands=L, sweep="bands")
             b.fitted("local", nfix, bands=L, sweep="bands")
+    res["best_placement"] = best_place
     res["rows"] = b.rows
     res["statements"] = where_it_loses(b.rows, list(envs))
+    res["unbracketed"] = equal_errors(b.rows, list(envs))
+    res["placement"] = placement_table(b.rows, list(envs))
+    res["weight_pairs"] = weight_pairs(b.rows, list(envs))
     write_json(a.out, res)
 
     res["render_floor"] = render_floor(sc, dict(sorted(keep.items())), envs["sun12"],
@@ -672,7 +1043,7 @@ def main(argv=None):
     gl = keep.get(f"local@{nfix}") or keep.get(f"global@{nfix}")
     res["relighting"] = relighting(sc, gl[0], gl[1], envs, b.refs, a)
     res["plots"] = plots(b.rows, a.out.with_suffix(""), list(envs))
-    res["targets"] = targets(res)
+    res["targets"] = targets(res) + field_targets(res)
     res["loadavg_end"] = finish_facts(res["machine"])["loadavg_end"]
     res["wall_s"] = time.perf_counter() - t0
     write_json(a.out, res)
@@ -683,4 +1054,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
