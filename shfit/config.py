@@ -81,8 +81,9 @@ Sections and keys (defaults in brackets):
     ``step`` [0.5]: camera-ray march step in voxels; ``reference_directions`` [512];
     ``methods`` [["reference", "exact_sh", "dense", "fitted"]]: what to render;
     ``bounces`` [1]: scattering events per light path (1 is single scattering; ``N > 1``
-    adds bounces 2..N from a dense multiple-scattering grid, `shfit.multiscatter`, for
-    an isotropic phase and a scalar albedo only: other settings are refused).
+    adds bounces 2..N from a dense multiple-scattering grid, `shfit.multiscatter`; with
+    ``phase_g != 0`` by the similarity relation there; a scalar albedo only: an RGB
+    albedo is refused).
 ``[probes]``
     ``count`` [2000]: probe points (drawn proportional to density) for the field error;
     ``seed`` [1].
@@ -484,10 +485,6 @@ def _validate_lighting(cfg: Config, source: str):
             raise ConfigError(f"{source}: [light] sun_dir: must be a non-zero direction"
                               " (towards the sun) when sun_mode = 'direct'")
     if cfg.render.bounces > 1:
-        if g != 0.0:
-            raise ConfigError(f"{source}: [render] bounces: {cfg.render.bounces} needs"
-                              f" [scene] phase_g = 0 (got {g}): multiple scattering of an"
-                              " anisotropic phase is not implemented")
         a = cfg.scene.albedo
         if isinstance(a, tuple) and len(set(a)) > 1:
             raise ConfigError(f"{source}: [scene] albedo: bounces > 1 needs one albedo for"

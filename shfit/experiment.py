@@ -62,7 +62,7 @@ from .dense import dense_field, dense_grid_sweep, grid_points
 from .fields import DenseGrid, Exact
 from .images import write_exr, write_png
 from .io import atomic_write, load_volume
-from .multiscatter import ms_image, multiple_scattering
+from .multiscatter import SunFittedBounces, bounces_transfer, ms_image
 from .plots import gallery
 from .sampling import density_samples, place_samples
 from .scenes import Scene, make_scene
@@ -506,8 +506,8 @@ def _sun_field(setup: RunSetup, field, model: str | None = None, samples=None):
             if setup.ms is not None:
                 T = T + setup.ms.methods_sun_at(grid_points(vol, res).reshape(-1, 3)
                                                 ).reshape(T.shape)
-            return SunFitted(fit_model("tucker", setup.cfg, None, None, vol,
-                                       camera=setup.camera, grid=T[..., None]))
+            return _sun_fitted(setup)(fit_model("tucker", setup.cfg, None, None, vol,
+                                                camera=setup.camera, grid=T[..., None]))
 
         return timed(fit_sun_grid, repeat=False)
 
@@ -516,10 +516,19 @@ def _sun_field(setup: RunSetup, field, model: str | None = None, samples=None):
                                  step=setup.vis_step)
         if setup.ms is not None:
             T = T + setup.ms.methods_sun_at(samples.points)
-        return SunFitted(fit_model(model, setup.cfg, samples.points, T[:, None],
-                                   setup.volume, camera=setup.camera))
+        return _sun_fitted(setup)(fit_model(model, setup.cfg, samples.points, T[:, None],
+                                            setup.volume, camera=setup.camera))
 
     return timed(fit_sun, repeat=False)
+
+
+def _sun_fitted(setup: RunSetup):
+    """The fitted sun field's class: `shfit.sun.SunFitted` (``T``, clamped to [0, 1]),
+    or with bounces folded in `shfit.multiscatter.SunFittedBounces` (clamped at 0:
+    the scattered sunlight's fluence may exceed 1)."""
+    if setup.ms is not None and setup.ms.folded is not None:
+        return SunFittedBounces
+    return SunFitted
 
 
 def _sun_bytes(sun_T) -> int:
@@ -540,29 +549,59 @@ class MultipleScattering:
     the grid at twice the ``[dense]`` resolution (at most the volume's own), seeded by
     its own dense transfer (what the reference and exact SH add to their exact single
     scattering), ``methods`` the grid at the ``[dense]`` resolution (what the dense grid
-    and the fitted models carry);
-    each ``(gx, gy, gz, K[+1])``, the last channel the direct sun's bounces."""
+    and the fitted models carry); each the *diffuse* part (`shfit.multiscatter.Bounces`,
+    shaded with the isotropic phase) ``(gx, gy, gz, K[+1])``, the last channel the direct
+    sun's bounces. With ``phase_g > 0`` also the *forward* parts ``reference_forward``
+    and ``methods_forward`` (shaded with the HG phase; None otherwise).
+
+    What a method's single-scattering field holds (`folded`): at ``g = 0`` the diffuse
+    grid (its phase is the field's), at ``g > 0`` the forward grid (the diffuse one is
+    rendered on its own, `separate`), at ``g < 0`` nothing (the diffuse one on its
+    own)."""
 
     reference: jax.Array
     methods: jax.Array
     reference_s: float
     methods_s: float
     bounce_means: list
+    _K: int = 0
+    _box: tuple = ()
+    phase_g: float = 0.0
+    reference_forward: jax.Array | None = None
+    methods_forward: jax.Array | None = None
 
-    def _at(self, points, channels):
+    @property
+    def folded(self) -> jax.Array | None:
+        """The methods' grid added to their single-scattering field (class docstring)."""
+        return self.methods if self.phase_g == 0.0 else self.methods_forward
 
-        g = self.methods[..., channels]
+    @property
+    def separate(self) -> jax.Array | None:
+        """The methods' grid rendered on its own with the isotropic phase, or None."""
+        return None if self.phase_g == 0.0 else self.methods
+
+    def _at(self, grid, points, channels):
+        if grid is None:
+            n = jnp.asarray(points).shape[0]
+            return jnp.zeros((n,) if isinstance(channels, int) else (n, self._K),
+                             self.methods.dtype)
+        g = grid[..., channels]
         lo, hi = self._box
         return trilinear(g, lo, hi, jnp.asarray(points, g.dtype))
 
     def methods_sky_at(self, points):
-        return self._at(points, slice(0, self._K))
+        """The `folded` grid's SH channels at ``points`` (zeros when nothing is)."""
+        return self._at(self.folded, points, slice(0, self._K))
 
     def methods_sun_at(self, points):
-        return self._at(points, self._K)
+        """The `folded` grid's sun channel at ``points``."""
+        return self._at(self.folded, points, self._K)
 
-    _K: int = 0
-    _box: tuple = ()
+    def separate_sky_at(self, points):
+        return self._at(self.separate, points, slice(0, self._K))
+
+    def separate_sun_at(self, points):
+        return self._at(self.separate, points, self._K)
 
 
 def stage_multiple_scattering(setup: RunSetup) -> RunSetup:
@@ -574,42 +613,56 @@ def stage_multiple_scattering(setup: RunSetup) -> RunSetup:
         return setup
     vol, cfg = setup.volume, setup.cfg
     kw = setup.transfer_kw
+    sun_dir = None if setup.sun is None else setup.sun.direction
 
     def grid(res):
-        T = None if setup.sun is None else sun_transmittance_grid(
-            vol, res, setup.sun.direction, step=setup.vis_step)
-        return multiple_scattering(vol, res, setup.bands, N, sun_T=T, **kw)
+        return bounces_transfer(vol, res, setup.bands, N, phase_g=setup.phase_g,
+                                sun_dir=sun_dir, **kw)
 
     res = dense_resolution(cfg, vol)
     # the reference's grid: twice the methods' along each axis, at most the volume's
     ref_res = tuple(min(int(v), 2 * r) for v, r in zip(vol.shape, res, strict=True))
-    (ref, per), ref_s, _ = timed(lambda: grid(ref_res), repeat=False)
-    (meth, _), meth_s, _ = timed(lambda: grid(res), repeat=False)
-    ms = MultipleScattering(ref, meth, ref_s, meth_s,
-                            [float(jnp.mean(p[..., 0])) for p in per], setup.bands ** 2,
-                            (vol.bbox_min, vol.bbox_max))
+    ref, ref_s, _ = timed(lambda: grid(ref_res), repeat=False)
+    meth, meth_s, _ = timed(lambda: grid(res), repeat=False)
+    ms = MultipleScattering(ref.diffuse, meth.diffuse, ref_s, meth_s,
+                            [float(jnp.mean(p[..., 0])) for p in ref.per_bounce],
+                            setup.bands ** 2, (vol.bbox_min, vol.bbox_max),
+                            phase_g=float(setup.phase_g), reference_forward=ref.forward,
+                            methods_forward=meth.forward)
     return dataclasses.replace(setup, ms=ms)
 
 
 def _plus_ms(setup: RunSetup, img, which: str):
-    """``img`` plus the image of bounces 2..N from the ``which`` grid, and its info."""
+    """``img`` plus the image of bounces 2..N from the ``which`` grid (the diffuse part
+    with the isotropic phase, the forward part with the run's), and its info."""
     if setup.ms is None:
         return img, {}
 
-    grid = setup.ms.reference
-    extra, run_s, _ = timed(lambda: ms_image(setup.volume, grid, setup.light_sh,
-                                             setup.camera, sun=setup.sun,
-                                             **setup.render_kw), repeat=False)
+    grid, fwd = setup.ms.reference, setup.ms.reference_forward
+
+    def extra():
+        out = ms_image(setup.volume, grid, setup.light_sh, setup.camera, sun=setup.sun,
+                       **setup.render_kw)
+        if fwd is not None:
+            out = out + ms_image(setup.volume, fwd, setup.light_sh, setup.camera,
+                                 sun=setup.sun, phase_g=setup.phase_g, **setup.render_kw)
+        return out
+
+    extra, run_s, _ = timed(extra, repeat=False)
     return np.asarray(img) + np.asarray(extra), dict(
         ms_grid=list(grid.shape[:3]), ms_s=setup.ms.reference_s, ms_render_s=run_s)
 
 
 def _with_ms_grid(setup: RunSetup, field, sun_T):
-    """The dense grid (and its sun grid) with the methods' bounces 2..N added."""
+    """The dense grid (and its sun grid) with the methods' `MultipleScattering.folded`
+    bounces added."""
     if setup.ms is None:
         return field, sun_T, {}
 
-    g = setup.ms.methods
+    g = setup.ms.folded
+    info = dict(ms_grid=list(setup.ms.methods.shape[:3]), ms_s=setup.ms.methods_s)
+    if g is None:
+        return field, sun_T, info
     K = setup.bands ** 2
     if tuple(g.shape[:3]) != tuple(field.values.shape[:3]):
         raise ExperimentError("the multiple-scattering grid and the dense grid differ in"
@@ -617,17 +670,71 @@ def _with_ms_grid(setup: RunSetup, field, sun_T):
     field = DenseGrid(field.values + g[..., :K], field.bbox_min, field.bbox_max)
     if sun_T is not None:
         sun_T = SunGrid(sun_T.values + g[..., K], sun_T.bbox_min, sun_T.bbox_max)
-    return field, sun_T, dict(ms_grid=list(g.shape[:3]), ms_s=setup.ms.methods_s)
+    return field, sun_T, info
 
 
 def _samples_with_ms(setup: RunSetup, samples):
-    """The samples' transfer plus the methods' bounces 2..N at them (what a fitted
-    model fits with ``bounces > 1``)."""
+    """The samples' transfer plus the methods' `MultipleScattering.folded` bounces at
+    them (what a fitted model fits with ``bounces > 1``)."""
     if setup.ms is None:
         return samples, {}
     vals = samples.values + setup.ms.methods_sky_at(samples.points)
     return dataclasses.replace(samples, values=vals), dict(
         ms_grid=list(setup.ms.methods.shape[:3]), ms_s=setup.ms.methods_s)
+
+
+def _separate_ms_image(setup: RunSetup, field=None, sun_field=None):
+    """The image of the methods' `MultipleScattering.separate` bounces (isotropic phase,
+    no background): the dense grid's own (``field`` None) or the given fitted ``field``
+    and ``sun_field``; None when the bounces are folded into the field."""
+    if setup.ms is None or setup.ms.separate is None:
+        return None
+    if field is None:
+        return ms_image(setup.volume, setup.ms.separate, setup.light_sh, setup.camera,
+                        sun=setup.sun, **setup.render_kw)
+    return render.render_image(setup.volume, field, setup.light_sh, setup.camera,
+                               background=None, sun=setup.sun, sun_field=sun_field,
+                               **setup.render_kw)
+
+
+def _tucker_grid_with_ms(setup: RunSetup, model: str):
+    """For ``model = "tucker"`` with bounces folded into the field: the SH grid swept at
+    ``[fit] grid_resolution`` plus the methods' `MultipleScattering.folded` bounces at
+    its nodes (what the Tucker model factorises); None otherwise (`fit_model`'s own
+    sweep)."""
+    if model != "tucker" or setup.ms is None or setup.ms.folded is None:
+        return None
+    vol, cfg = setup.volume, setup.cfg
+    res = tk.grid_shape(vol.bbox_min, vol.bbox_max, cfg.fit.grid_resolution)
+    grid = dense_grid_sweep(vol, res, setup.bands, **setup.transfer_kw)
+    pts = grid_points(vol, res).reshape(-1, 3)
+    return grid + setup.ms.methods_sky_at(pts).reshape(grid.shape)
+
+
+def _fit_separate_ms(setup: RunSetup, model: str, samples):
+    """A fitted ``model``'s own fit of the `MultipleScattering.separate` bounces (the
+    same model and samples as its single-scattering field; Tucker: of the grid at
+    ``[fit] grid_resolution``), with its sun channel (`shfit.sun.SunFitted`):
+    ``(field, sun_field | None)``, or ``(None, None)`` when nothing is separate."""
+    if setup.ms is None or setup.ms.separate is None:
+        return None, None
+    cfg, vol = setup.cfg, setup.volume
+    if model == "tucker":
+        res = tk.grid_shape(vol.bbox_min, vol.bbox_max, cfg.fit.grid_resolution)
+        pts = grid_points(vol, res).reshape(-1, 3)
+        sky = setup.ms.separate_sky_at(pts).reshape(tuple(res) + (-1,))
+        field = fit_model("tucker", cfg, None, None, vol, camera=setup.camera,
+                          light_sh=setup.light_sh, grid=sky)
+        sun = None if setup.sun is None else SunFittedBounces(fit_model(
+            "tucker", cfg, None, None, vol, camera=setup.camera,
+            grid=setup.ms.separate_sun_at(pts).reshape(tuple(res) + (1,))))
+        return field, sun
+    pts = samples.points
+    field = fit_model(model, cfg, pts, setup.ms.separate_sky_at(pts), vol,
+                      camera=setup.camera, light_sh=setup.light_sh)
+    sun = None if setup.sun is None else SunFittedBounces(fit_model(
+        model, cfg, pts, setup.ms.separate_sun_at(pts)[:, None], vol, camera=setup.camera))
+    return field, sun
 
 
 def _reference_for_viewer(ti, img, setup: RunSetup):
@@ -705,10 +812,20 @@ def stage_dense(setup: RunSetup, cache: Cache, keep: dict | None = None
         img_err = setup.field_image_error(field)
         sun_T, sun_s, sun_comp = _sun_field(setup, field)
         field, sun_T, ms = _with_ms_grid(setup, field, sun_T)
-        if keep is not None:
+        separate = setup.ms is not None and setup.ms.separate is not None
+        if keep is not None and not separate:
             keep["dense"] = (field, sun_T)
-        img, run_s, comp_s = timed(lambda: setup.render(field, sun_T), repeat=True)
-        return dict(storage_bytes=int(field.storage_bytes) + _sun_bytes(sun_T), **ms,
+
+        def draw():
+            img = setup.render(field, sun_T)
+            extra = _separate_ms_image(setup)  # g != 0: the diffuse bounces, isotropic
+            return img if extra is None else img + extra
+
+        img, run_s, comp_s = timed(draw, repeat=True)
+        ms_bytes = 0 if not separate else int(setup.ms.separate.size
+                                              * setup.ms.separate.dtype.itemsize)
+        return dict(storage_bytes=int(field.storage_bytes) + _sun_bytes(sun_T) + ms_bytes,
+                    **ms,
                     precompute_s=pre_s + sun_s + ms.get("ms_s", 0.0), render_s=run_s,
                     compile_s=comp_s + pre_comp + sun_comp, field_rel_rms=err,
                     field_image_rms=img_err,
@@ -808,21 +925,35 @@ def stage_fit(setup: RunSetup, model: str, samples: Samples, keep: dict | None =
     samples, ms = _samples_with_ms(setup, samples)
     field, fit_s, fit_comp = timed(
         lambda: fit_model(model, cfg, samples.points, samples.values, setup.volume,
-                          camera=setup.camera, light_sh=setup.light_sh),
+                          camera=setup.camera, light_sh=setup.light_sh,
+                          grid=_tucker_grid_with_ms(setup, model)),
         repeat=False)
     err = setup.field_error(field, ms_included=setup.ms is not None)
     img_err = setup.field_image_error(field, ms_included=setup.ms is not None)
     sun_T, sun_s, sun_comp = _sun_field(setup, field, model, samples)
-    if keep is not None:
+    # g != 0: the diffuse bounces, fitted on their own by the same model (isotropic)
+    (ms_field, ms_sun), ms_fit_s, ms_comp = timed(
+        lambda: _fit_separate_ms(setup, model, samples), repeat=False)
+    if keep is not None and ms_field is None:
         keep[model] = (field, sun_T)
-    img, run_s, comp_s = timed(lambda: setup.render(field, sun_T), repeat=True)
+
+    def draw():
+        img = setup.render(field, sun_T)
+        if ms_field is None:
+            return img
+        return img + _separate_ms_image(setup, ms_field, ms_sun)
+
+    img, run_s, comp_s = timed(draw, repeat=True)
     cond = getattr(field, "cond", None)
     # a Tucker field from the grid uses no samples: its precompute is its sweep and fit
     sampled = model != "tucker"
+    ms_bytes = 0 if ms_field is None else int(ms_field.storage_bytes) + _sun_bytes(ms_sun)
+    if ms_field is not None:
+        ms = dict(ms, ms_fit_s=ms_fit_s, ms_storage_bytes=ms_bytes)
     info = dict(
-        storage_bytes=int(field.storage_bytes) + _sun_bytes(sun_T), **ms,
+        storage_bytes=int(field.storage_bytes) + _sun_bytes(sun_T) + ms_bytes, **ms,
         precompute_s=(samples.seconds if sampled else 0.0) + fit_s + sun_s
-        + ms.get("ms_s", 0.0),
+        + ms.get("ms_s", 0.0) + (ms_fit_s if ms_field is not None else 0.0),
         render_s=run_s, compile_s=comp_s + fit_comp + samples.compile_s + sun_comp,
         **_sun_info(sun_T, sun_s),
         field_rel_rms=err, field_image_rms=img_err,
@@ -935,7 +1066,23 @@ def _reference_kind(setup: RunSetup) -> str:
         s += (f"; bounces 2..{setup.cfg.render.bounces} from the dense multiple-scattering"
               f" grid at {r} (twice the methods' grid, at most the volume's voxels;"
               " shfit.multiscatter), independent of the methods' grid")
+        if setup.phase_g > 0:
+            s += (f", by the similarity relation (bounces 2..N in the reduced medium"
+                  f" sigma_t - g sigma_s, (1 - g) sigma_s with g = {setup.phase_g} and the"
+                  " isotropic phase, its forward-scattered direct light shaded with HG)")
+        elif setup.phase_g < 0:
+            s += ", bounces 2..N with the isotropic phase (g < 0: no similarity scaling)"
     return s
+
+
+def _ms_approximation(g: float) -> str:
+    """How bounces 2..N treat the phase (metrics.json ``multiple_scattering``)."""
+    if g == 0:
+        return "exact (isotropic phase)"
+    if g > 0:
+        return ("similarity relation (delta-Eddington): reduced medium, isotropic diffuse"
+                " bounces, forward part shaded with HG")
+    return "isotropic phase for bounces 2..N (g < 0: no similarity scaling)"
 
 
 def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
@@ -965,7 +1112,8 @@ def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
                           reference_grid=list(setup.ms.reference.shape[:3]),
                           methods_grid=list(setup.ms.methods.shape[:3]),
                           reference_s=setup.ms.reference_s, methods_s=setup.ms.methods_s,
-                          mean_sky_dc_per_bounce=setup.ms.bounce_means),
+                          mean_sky_dc_per_bounce=setup.ms.bounce_means,
+                          approximation=_ms_approximation(setup.phase_g)),
                       sun=None if setup.sun is None else dict(
                           direction=np.asarray(setup.sun.direction).tolist(),
                           irradiance=np.asarray(setup.sun.irradiance).tolist())),

@@ -1,5 +1,6 @@
 """Multiple scattering on a dense grid: the one-bounce operator iterated, for an
-isotropic phase (docs/design.md, physics: ``[render] bounces``).
+isotropic phase and, by the similarity relation, for Henyey-Greenstein (docs/design.md,
+physics: ``[render] bounces``).
 
 **Transfer after n bounces.** With ``σ_s = α σ_t`` and an isotropic phase, single
 scattering is ``L_s^{(1)}(x) = σ_s(x)/(4π) Σ_k l_k t_k^{(1)}(x)`` with the visibility
@@ -13,6 +14,39 @@ and ``L_s = σ_s/(4π) Σ_k l_k Σ_{n<=N} t_k^{(n)}``: still linear in the light
 render of ``Σ_n t^{(n)}`` is the usual one (a `shfit.fields.DenseGrid`) and relighting
 keeps working. The sun's bounces use the same operator seeded by its direct term
 ``T(x → sun)`` (one more channel: its first bounce is ``E T / (4π)``).
+
+**Anisotropic phase** (HG ``g != 0``, `bounces_transfer`): single scattering stays
+exact (the HG phase against the true visibility, `shfit.phase`); bounces ``2..N`` use
+the *similarity relation* in its delta-Eddington form. HG is replaced, for the light
+between the first and the last scattering event, by ``p ≈ f δ(forward) + (1 - f)/(4π)``
+with ``f = g`` (same normalisation, same mean cosine ``g``). A forward delta event does
+not change the light, so transport under that phase is exactly transport in the
+*reduced medium* (`reduced_medium`) ``σ_t* = σ_t - f σ_s``, ``σ_s* = (1 - f) σ_s`` with
+the isotropic phase: the operator above on ``σ_t*, σ_s*`` (``K*``). In that medium the
+unscattered-or-forward-scattered ("direct") light has the transfer ``t*`` (the visibility
+transfer of ``σ_t*``; ``T*`` for the sun) and the light that scattered ``m`` times
+(isotropically) ``u^{(m+1)} = (K*)^m t*``. At the last event, at a camera-ray sample of
+the *true* medium (true ``σ_t`` along the camera ray, true ``σ_s``):
+
+- the direct part is still directional: ``t*`` is shaded with the exact HG phase like
+  single scattering, and the first bounce ``t`` is exact, so bounces add the *forward*
+  transfer ``t* - t >= 0`` (``T* - T`` for the sun) shaded with HG (`Bounces.forward`:
+  folded into a single-scattering field, it shares its phase and its effective light);
+- the rest is nearly isotropic (its fluence is what the similarity relation preserves:
+  the diffusion equations of the true and reduced media coincide, ``D = 1/(3 σ_t*)``
+  and the same ``σ_a``): ``Σ_{n=2..N} u^{(n)}`` shaded with the isotropic phase,
+  ``σ_s/(4π) Σ_k l_k u_k`` (`Bounces.diffuse`).
+
+Both are linear in the light (relighting keeps working); the diffuse part needs its own
+isotropic render (`ms_image`) when ``g != 0``. The bounce count ``N`` counts the reduced
+medium's isotropic events (the forward transfer, with any number of forward events, is
+part of bounce 2), so a truncated ``N`` holds some paths with more than ``N`` true HG
+events: against Mitsuba's ``max_depth = N + 1`` this is part of the approximation's
+measured error (below). At ``g = 0``, ``f = 0``: the reduced medium is the medium,
+``forward`` vanishes and the result is the isotropic one above exactly. For ``g < 0`` a
+negative forward peak would make ``p`` negative, so ``f = max(g, 0) = 0``: bounces
+``2..N`` with the isotropic phase in the medium as it is (a stated approximation, not
+validated against Mitsuba).
 
 **The sweep** (`bounce`). For each direction of a sphere rule (the dense grid's
 directions and weights), the inner integral ``I(x) = ∫_0^Δ e^{-τ(s)} S(x + sω) ds +
@@ -39,6 +73,7 @@ from that of 8 by 20% (N = 1, single scattering), 11%, 6.7%, 4.0%, 2.4%, 1.3%, 0
 from __future__ import annotations
 
 import functools
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,14 +82,33 @@ from jaxtyping import Array, Float
 
 from .dense import check_resolution, dense_grid_sweep, grid_points
 from .fields import DenseGrid
+from .phase import check_g
 from .sh import sphere_rule
-from .sun import SunGrid
+from .sun import SunGrid, SunTransmittance, sun_transmittance_grid
 from .visibility import DEFAULT_DIRECTIONS
 from .volume import Volume, default_step, flat_lookup, padded_flat, ray_box, sample_density
 
-__all__ = ["bounce", "multiple_scattering", "scalar_albedo", "ms_fields", "ms_image"]
+__all__ = ["bounce", "Bounces", "SunFittedBounces", "bounces_transfer", "reduced_medium",
+           "multiple_scattering", "scalar_albedo", "ms_fields", "ms_image"]
 
 _FOUR_PI = 4.0 * np.pi
+
+
+class SunFittedBounces(SunTransmittance):
+    """A fitted field ``field`` (``eval(points) -> (n, 1)``) of the sun's channel with
+    bounces in it (``T`` plus bounce transfer, or the diffuse bounces alone), clamped at
+    0 only: unlike ``T`` itself (`shfit.sun.SunFitted`, clamped to ``[0, 1]``) the
+    fluence of scattered sunlight per unit irradiance may exceed 1."""
+
+    field: Any
+
+    def eval(self, points):
+        v = self.field.eval(points)
+        return jnp.maximum(jnp.reshape(v, v.shape[:1]), 0.0)
+
+    @property
+    def storage_bytes(self) -> int:
+        return int(self.field.storage_bytes)
 
 
 def scalar_albedo(volume: Volume, who: str = "multiple_scattering") -> float:
@@ -186,11 +240,97 @@ def bounce(volume: Volume, transfer: Float[Array, "gx gy gz C"], *,
     return _bounce_jit(volume, src, dirs, w, step, res, _groups(volume, res, dirs))
 
 
+def reduced_medium(volume: Volume, phase_g: float) -> Volume:
+    """The similarity relation's reduced medium (module docstring, anisotropic phase):
+    forward fraction ``f = max(g, 0)``, ``σ_t* = σ_t - f σ_s`` (``sigma_scale`` times
+    ``1 - f α``) and ``σ_s* = (1 - f) σ_s`` (albedo ``α (1 - f) / (1 - f α)``), with the
+    isotropic phase; the volume itself when ``f = 0``."""
+    f = max(check_g(phase_g, "reduced_medium(phase_g)"), 0.0)
+    if f == 0.0:
+        return volume
+    a = scalar_albedo(volume, "reduced_medium")
+    return volume.replace(sigma_scale=float(volume.sigma_scale) * (1.0 - f * a),
+                          albedo=a * (1.0 - f) / (1.0 - f * a))
+
+
+class Bounces(NamedTuple):
+    """The transfer of bounces ``2..N`` on a dense grid (`bounces_transfer`), each
+    ``(gx, gy, gz, K[+1])`` (the last channel the direct sun's, when asked).
+
+    ``diffuse``: ``Σ_{n=2..N} u^{(n)}``, rendered with the *isotropic* phase
+    (`ms_image`); ``forward``: ``t* - t`` (and ``T* - T`` for the sun), the light
+    carried forward by the phase's forward peak, rendered with the *HG* phase like
+    single scattering (`ms_image` with ``phase_g``), or None when ``f = 0`` (``g <= 0``)
+    or ``N = 1``; ``per_bounce``: each ``u^{(n)}``, ``n = 2..N``.
+    """
+
+    diffuse: Array
+    forward: Array | None
+    per_bounce: list
+
+
+def bounces_transfer(volume: Volume, resolution, bands: int, bounces: int, *,
+                     phase_g: float = 0.0, sun_dir=None,
+                     directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
+                     rule: str = "fibonacci", first=None) -> Bounces:
+    """The transfer of bounces ``2..N`` for any HG ``phase_g`` (module docstring).
+
+    Args:
+        volume: the medium (scalar albedo).
+        resolution: an int or ``(gx, gy, gz)`` (cell-centred nodes over the box).
+        bands: SH bands; bounces: ``N >= 1`` (1 gives zeros: single scattering only).
+        phase_g: the HG asymmetry in ``(-1, 1)``; ``g > 0`` uses the similarity
+            relation (the reduced medium, `reduced_medium`), ``g <= 0`` the medium as it
+            is with the isotropic phase for bounces ``2..N``.
+        sun_dir: optional ``(3,)`` towards a direct sun: its bounces become one more
+            channel (seeded by `shfit.sun.sun_transmittance_grid` of the reduced
+            medium; ``forward`` then holds ``T* - T`` too).
+        directions, step, rule: the sphere rule and substep, as the dense grid's.
+        first: the reduced medium's single-scattering transfer ``t*`` at the nodes
+            (default `shfit.dense.dense_grid_sweep` with the same rule and step).
+
+    Returns:
+        `Bounces`.
+    """
+    res = check_resolution(resolution)
+    if isinstance(bounces, bool) or int(bounces) != bounces or bounces < 1:
+        raise ValueError(f"bounces_transfer(bounces={bounces!r}): expected an integer >= 1")
+    g = check_g(phase_g, "bounces_transfer(phase_g)")
+    red = reduced_medium(volume, g)
+    kw = dict(directions=directions, step=step, rule=rule)
+
+    def seed(vol):
+        t = dense_grid_sweep(vol, res, bands, **kw)
+        if sun_dir is None:
+            return t
+        T = sun_transmittance_grid(vol, res, sun_dir, step=step)
+        return jnp.concatenate([t, T.astype(t.dtype)[..., None]], axis=-1)
+
+    if first is None:
+        u = seed(red)
+    else:
+        u = jnp.asarray(first)
+        if sun_dir is not None:
+            T = sun_transmittance_grid(red, res, sun_dir, step=step)
+            u = jnp.concatenate([u, T.astype(u.dtype)[..., None]], axis=-1)
+    forward = None
+    if red is not volume and int(bounces) > 1:
+        forward = u - seed(volume)
+    total = jnp.zeros_like(u)
+    per = []
+    for _ in range(int(bounces) - 1):
+        u = bounce(red, u, **kw)
+        per.append(u)
+        total = total + u
+    return Bounces(total, forward, per)
+
+
 def multiple_scattering(volume: Volume, resolution, bands: int, bounces: int, *,
                         directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
                         rule: str = "fibonacci", sun_T=None,
                         first=None) -> tuple[Array, list[Array]]:
-    """The transfer of bounces ``2..N`` on a dense grid.
+    """The transfer of bounces ``2..N`` on a dense grid for the isotropic phase
+    (`bounces_transfer` at ``g = 0``, whose ``forward`` is None).
 
     Args:
         volume: the medium (scalar albedo).
@@ -213,20 +353,17 @@ def multiple_scattering(volume: Volume, resolution, bands: int, bounces: int, *,
         if first is None else jnp.asarray(first)
     if sun_T is not None:
         t = jnp.concatenate([t, jnp.asarray(sun_T, t.dtype)[..., None]], axis=-1)
-    total = jnp.zeros_like(t)
-    per = []
-    for _ in range(int(bounces) - 1):
-        t = bounce(volume, t, directions=directions, step=step, rule=rule)
-        per.append(t)
-        total = total + t
-    return total, per
+    out = bounces_transfer(volume, res, bands, bounces, directions=directions, step=step,
+                           rule=rule, first=t)
+    return out.diffuse, out.per_bounce
 
 
 def ms_fields(volume: Volume, grid: Array, bands: int, *, sun=None):
-    """The transfer of bounces ``2..N`` (`multiple_scattering`'s ``total``) as fields:
-    a `shfit.fields.DenseGrid` of its ``K`` SH channels and, with a direct ``sun``
-    (isotropic phase), a `shfit.sun.SunGrid` of its sun channel (the renderer's sun
-    term ``σ_s E p T`` with ``p = 1/(4π)`` is then the sun's bounces)."""
+    """A grid of bounce transfer (`Bounces`' ``diffuse`` or ``forward``,
+    `multiple_scattering`'s ``total``) as fields: a `shfit.fields.DenseGrid` of its
+    ``K`` SH channels and, with a direct ``sun``, a `shfit.sun.SunGrid` of its sun
+    channel (the renderer's sun term ``σ_s E p T``: with ``p = 1/(4π)`` the sun's
+    diffuse bounces, with the HG ``p`` its forward part)."""
 
     K = bands * bands
     sky = DenseGrid(grid[..., :K], volume.bbox_min, volume.bbox_max)
@@ -239,9 +376,11 @@ def ms_fields(volume: Volume, grid: Array, bands: int, *, sun=None):
 
 
 def ms_image(volume: Volume, grid: Array, light_sh, camera, *, sun=None, **kw):
-    """The image of bounces ``2..N`` alone (no background): `shfit.render.render_image`
-    of `ms_fields` (``kw``: its step, occupancy, ...). Add it to a single-scattering
-    image (the reference's, exact SH's) for the ``N``-bounce image."""
+    """The image of a grid of bounce transfer alone (no background):
+    `shfit.render.render_image` of `ms_fields` (``kw``: its step, occupancy, ``phase_g``
+    ...). ``diffuse`` is rendered with the default isotropic phase, ``forward`` with
+    ``phase_g=g`` (module docstring); add both to a single-scattering image (the
+    reference's, exact SH's) for the ``N``-bounce image."""
     from .render import render_image  # the renderer sits above the fields layer
 
     K = int(jnp.asarray(light_sh).shape[0])

@@ -63,8 +63,6 @@ def test_ablation_config_has_its_sweeps():
      r"\[light\] sun_dir: must be a non-zero direction"),
     ({"light": {"sun_mode": "sun"}}, r"\[light\] sun_mode: 'sun' is not one of"),
     ({"render": {"bounces": 0}}, r"\[render\] bounces: 0 is below the minimum 1"),
-    ({"render": {"bounces": 2}, "scene": {"phase_g": 0.6}},
-     r"\[render\] bounces: 2 needs \[scene\] phase_g = 0"),
     ({"render": {"bounces": 2}, "scene": {"albedo": [0.9, 0.8, 0.9]}},
      r"\[scene\] albedo: bounces > 1 needs one albedo"),
 ])
