@@ -3,7 +3,8 @@
 Run:  python experiments/bench_paper.py [--quick] [--scenes paper,wdas,smoke] [--size N]
 Out:  experiments/results/bench_paper.json (atomic), bench_paper.md (the tables) and
       bench_paper_<scene>_fronts.png (the Pareto fronts), and a printed copy of the
-      Markdown; ``--quick`` writes bench_paper_quick.* (git-ignored) instead.
+      Markdown; ``--quick`` writes bench_paper_quick.* and bench_paper_<scene>_fronts_quick.png
+      (git-ignored) instead.
 
 Scenes (each from its config in ``configs/``, built by `shfit.experiment.RunSetup`):
 
@@ -530,8 +531,8 @@ def weight_pairs(rows, eq) -> list[dict]:
     return out
 
 
-def front_plots(res: dict, prefix: Path) -> list[str]:
-    """``<prefix>_fronts.png``: FLIP against storage, precompute and render time
+def front_plots(res: dict, path: Path) -> list[str]:
+    """``path`` (a PNG): FLIP against storage, precompute and render time
     (`_common.front_panel`: each fit by model, hollow when weighted, a triangle at the
     paper's placement; the dense front through its grids; the Pareto front of all
     fields; the exact-SH floor)."""
@@ -562,7 +563,7 @@ def front_plots(res: dict, prefix: Path) -> list[str]:
     fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=7,
                frameon=False)
     fig.tight_layout(rect=(0, 0.12, 1, 1))
-    path = save_figure(fig, Path(f"{prefix}_fronts.png"), dpi=90)
+    path = save_figure(fig, path, dpi=90)
     return [path.name]
 
 
@@ -868,7 +869,9 @@ def main(argv=None):
         a.dense = sorted({*ladder, a.dense_baseline})
         sc = BenchScene(cfg, a.size, a.size)
         res = bench_scene(sc, a)
-        res["plots"] = front_plots(res, a.out.with_name(f"{a.out.stem}_{key}"))
+        stem = a.out.stem.removesuffix("_quick")  # bench_paper_<scene>_fronts[_quick].png
+        res["plots"] = front_plots(res, a.out.with_name(
+            f"{stem}_{key}_fronts{'_quick' if q else ''}.png"))
         result["scenes"][key] = res
         result["loadavg_end"] = finish_facts(result["machine"])["loadavg_end"]
         result["wall_s"] = time.perf_counter() - t0
