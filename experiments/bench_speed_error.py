@@ -525,7 +525,11 @@ def plots(rows, out_prefix: Path, light_names):
             ax.grid(True, which="both", alpha=0.3)
         axes[0][-1].legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
         fig.tight_layout()
-        path = save_figure(fig, Path(f"{out_prefix}_{xkey.split('_')[0]}.png"), dpi=100)
+        # a quick run's plots end in _quick too (git-ignored with its JSON: *_quick.*)
+        stem, quick = str(out_prefix), str(out_prefix).endswith("_quick")
+        stem = stem[:-len("_quick")] if quick else stem
+        path = save_figure(fig, Path(f"{stem}_{xkey.split('_')[0]}"
+                                     f"{'_quick' if quick else ''}.png"), dpi=100)
         paths.append(path.name)
     return paths
 
