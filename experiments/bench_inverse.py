@@ -26,6 +26,14 @@ the recovered density's relative L2 error and mass against the truth, and, with 
 common evaluator (our reference renderer), the image error of each recovered density
 on the fitting views and on a held-out view.
 
+Memory. The density fit's gradient step at 32^3 (both modes), 1 and N views, with and
+without ``jax.checkpoint`` per view: XLA's compiled memory analysis and the peak RSS
+growth of one step.
+
+Sun. A direct sun's direction and strength from the fitting view's reference render
+(`fit_light(..., fit_sun_dir=True)`): from the coarse scan's guess, from a guess 20
+degrees off, and under 1% noise; the held-out view relit with the recovered sky and sun.
+
     python experiments/bench_inverse.py            # full: ~20 min on 2 busy cores
     python experiments/bench_inverse.py --quick    # smoke: ~3 min, *_quick.json
 """
@@ -34,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import resource
 import time
 
 import jax
@@ -51,8 +60,19 @@ from _common import (
 from shfit import lighting as L
 from shfit import scenes
 from shfit.fields import Exact
-from shfit.inverse import default_schedule, fit_density, fit_light, volume_mass
+from shfit.inverse import (
+    DEFAULT_TRANSFER_RESOLUTION,
+    default_schedule,
+    fit_density,
+    fit_light,
+    image_loss,
+    sun_channel_image,
+    transfer_grid,
+    volume_mass,
+    with_sun_channel,
+)
 from shfit.render import Camera, TransferImages, relight, render_reference, transfer_images
+from shfit.sun import Sun
 from shfit.volume import Volume
 
 #: Mitsuba's tutorial clamps its grid to ``[1e-6, 1]`` (densities of O(1)); ours too.
@@ -68,6 +88,12 @@ LIGHT_WEIGHTS = {"all": None, "coverage^2": lambda c: c * c}
 SKY = dict(zenith_rgb=(0.25, 0.45, 1.0), horizon_rgb=(1.0, 0.9, 0.75),
            ground_rgb=(0.25, 0.2, 0.15), sun_dir=(0.4, 0.3, 0.85), sun_strength=6.0,
            sun_size_deg=6.0)
+#: The density fit's default resolution, at which its gradient step's memory is measured
+#: in both modes.
+MEMORY_RESOLUTION = 32
+#: The direct sun of the sun-direction part (the sky then has no sun lobe).
+SUN_DIR = (0.4, 0.3, 0.85)
+SUN_E = (5.0, 4.6, 4.2)
 
 
 def ring(n, width, *, radius=3.5, elevations=(1.2, -0.4), fov=55.0, phase=0.0):
@@ -133,6 +159,119 @@ def bench_light(vol, env, fit_cam, held_cam, bands_list, directions, rng) -> lis
                 f" {row['held_out_true_sh']['flip']:.4f})")
             out.append(row)
     return out
+
+
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
+
+
+def bench_sun(vol, sky, fit_cam, held_cam, bands, directions, rng) -> dict:
+    """The direct sun's direction and strength from one image (`fit_light`,
+    ``fit_sun_dir=True``), from the coarse scan's guess and from a guess 20 degrees off.
+    The target is our reference render (direct quadrature of the sky map, the exact
+    shadow march for the sun) of the fitting view; the model is the view's exact-SH
+    transfer images (``Exact``) and the re-marched sun channel. Reported: the
+    direction's angular error, the strength's relative error, the solve's steps and
+    wall time, the same under 1% noise (with the first-order bound
+    ``1% / sigma_min``), and the held-out view relit with the recovered sky and sun
+    against its reference. Pixel weights: ``coverage^2`` (the sky discounted)."""
+    sun = Sun(SUN_DIR, SUN_E)
+    ref_fit = np.asarray(render_reference(vol, sky, fit_cam, sun=sun))
+    ref_held = np.asarray(render_reference(vol, sky, held_cam, sun=sun))
+    field = Exact(vol, bands, directions)
+    ti_fit = transfer_images(vol, field, fit_cam)
+    ti_held = transfer_images(vol, field, held_cam)
+    noise = rng.standard_normal(ref_fit.shape)
+    noise *= 0.01 * np.linalg.norm(ref_fit) / np.linalg.norm(noise)
+    off = np.cross(sun.direction, (0.0, 0.0, 1.0))
+    off /= np.linalg.norm(off)
+    a = math.radians(20.0)
+    guess20 = math.cos(a) * sun.direction + math.sin(a) * off
+    # The sky pixels discounted (what a few SH bands cannot fit; LIGHT_WEIGHTS).
+    wts = LIGHT_WEIGHTS["coverage^2"](1.0 - np.asarray(ti_fit.t_far, np.float64))
+    rows = []
+    for name, img, init in (("scan", ref_fit, None), ("given_20deg", ref_fit, guess20),
+                            ("scan_noise_1pct", (ref_fit + noise).astype(np.float32), None)):
+        t0 = time.perf_counter()
+        fit = fit_light(img, vol, ti_fit, fit_cam, fit_sun_dir=True, sun_dir=init,
+                        weights=wts)
+        wall = time.perf_counter() - t0
+        sf = fit.sun_fit
+        ti_h = with_sun_channel(ti_held, sun_channel_image(vol, held_cam, fit.sun_dir))
+        relit = np.asarray(relight(ti_h, fit.light_sh, background=sky,
+                                   sun=Sun(np.asarray(fit.sun_dir, np.float64),
+                                           np.maximum(np.asarray(fit.sun_strength), 0.0))))
+        row = dict(start=name, init_dir=list(sf.init_dir), dir=np.asarray(fit.sun_dir).tolist(),
+                   angle_error_deg=_angle_deg(fit.sun_dir, sun.direction),
+                   strength=np.asarray(fit.sun_strength).tolist(),
+                   strength_rel_error=rel(fit.sun_strength, sun.irradiance),
+                   light_rel_error=rel(fit.light_sh, L.project_sh(sky, bands)),
+                   num_steps=sf.num_steps, result=sf.result, moved_deg=sf.moved_deg,
+                   residual_init=sf.residual_init, residual=sf.residual,
+                   sigma_min=sf.sigma_min,
+                   first_order_bound_1pct_deg=math.degrees(sf.direction_sensitivity(0.01)),
+                   cond=fit.cond, wall_s=wall, solve_s=sf.wall_s,
+                   held_out_relit=image_error(relit, ref_held))
+        log(f"sun [{name}]: angle error {row['angle_error_deg']:.4f} deg, strength err"
+            f" {row['strength_rel_error']:.3g}, {sf.num_steps} LM steps, {wall:.1f} s;"
+            f" held-out FLIP {row['held_out_relit']['flip']:.4f}")
+        rows.append(row)
+    return dict(sun_dir=sun.direction.tolist(), sun_irradiance=list(SUN_E), bands=bands,
+                directions=directions, weights="coverage^2", rows=rows)
+
+
+# --------------------------------------------------------------------------------------
+# Density: memory of the gradient step
+
+
+def bench_memory(env, res, width, bands, directions, views_list, sigma_scale) -> list:
+    """Compiled memory of `fit_density`'s gradient step (loss and gradient of the image
+    loss through the renderer and the differentiated transfer grid) at ``res^3`` (the
+    default 32^3 in both modes), with and without ``jax.checkpoint`` per view, for
+    several view counts of ``width^2`` pixels: XLA's ``memory_analysis()`` of the
+    compiled step (temporaries, arguments, outputs; shapes only, so the targets are
+    zeros), and the process's peak RSS growth over one run of the checkpointed step
+    with the most views (``ru_maxrss``: a lower bound, the peak may have been reached
+    before)."""
+    dt = jnp.float32
+    truth = scenes.sphere_cloud(res, n_spheres=12, sigma_scale=sigma_scale, albedo=0.9,
+                                seed=3).volume
+    cams = ring(max(views_list), width)
+    lo, hi = jnp.asarray(truth.bbox_min, dt), jnp.asarray(truth.bbox_max, dt)
+    l_sh = L.project_sh(env, bands).astype(dt)
+    theta = jnp.full(truth.shape, -3.0, dt)
+    rows = []
+    for n in views_list:
+        tg = [(c, jnp.zeros((width, width, 3), dt)) for c in cams[:n]]
+        for ckpt in (True, False):
+            def loss(th, tg=tg, ckpt=ckpt):
+                vol = Volume(jax.nn.softplus(th), lo, hi, truth.sigma_scale, truth.albedo)
+                field = transfer_grid(vol, min(res, DEFAULT_TRANSFER_RESOLUTION), bands,
+                                      directions=directions)
+                return image_loss(vol, field, l_sh, tg, background=env, checkpoint=ckpt)
+
+            t0 = time.perf_counter()
+            compiled = jax.jit(jax.value_and_grad(loss)).lower(theta).compile()
+            t_c = time.perf_counter() - t0
+            m = compiled.memory_analysis()
+            row = dict(resolution=res, width=width, views=n, checkpoint=ckpt, compile_s=t_c,
+                       temp_bytes=int(m.temp_size_in_bytes),
+                       argument_bytes=int(m.argument_size_in_bytes),
+                       output_bytes=int(m.output_size_in_bytes),
+                       generated_code_bytes=int(m.generated_code_size_in_bytes))
+            if ckpt and n == max(views_list):
+                before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+                t0 = time.perf_counter()
+                jax.block_until_ready(compiled(theta))
+                row["step_s"] = time.perf_counter() - t0
+                row["ru_maxrss_growth_bytes"] = 1024 * int(
+                    resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before)
+            log(f"memory: {n} views, checkpoint={ckpt}: temporaries"
+                f" {row['temp_bytes'] / 2**20:.1f} MiB (compiled in {t_c:.1f} s)")
+            rows.append(row)
+    return rows
 
 
 # --------------------------------------------------------------------------------------
@@ -226,6 +365,8 @@ def bench_density(args, env) -> dict:
     log(f"density: {args.views} targets {args.width}^2 rendered in"
         f" {time.perf_counter() - t0:.1f} s")
     sched = default_schedule(res, args.iterations)
+    memory = bench_memory(env, MEMORY_RESOLUTION, args.width, args.bands,
+                          args.transfer_directions, args.memory_views, args.sigma_scale)
     ours = fit_density(list(zip(cams, targets, strict=True)), env,
                        bbox=(truth.bbox_min, truth.bbox_max), resolution=res,
                        iterations=args.iterations, learning_rate=args.lr,
@@ -237,7 +378,8 @@ def bench_density(args, env) -> dict:
                                                    f" ({st.seconds[-1]:.2f} s)"))
     out = dict(resolution=res, views=args.views, width=args.width,
                iterations=args.iterations, schedule=sched, init_density=args.init_density,
-               sigma_scale=args.sigma_scale, truth_mass=volume_mass(truth))
+               sigma_scale=args.sigma_scale, truth_mass=volume_mass(truth),
+               memory=memory)
     out["ours"] = dict(loss=ours.loss.tolist(), seconds=ours.seconds.tolist(),
                        time_per_iteration_s=ours.time_per_iteration,
                        final_loss=ours.final_loss, learning_rate=args.lr, bands=args.bands,
@@ -283,6 +425,8 @@ def main():
     args.init_density = 0.02
     args.sigma_scale = 4.0
     args.transfer_directions = 16 if q else 32
+    # Compiled memory of the gradient step: 1 and N views, with and without checkpoint.
+    args.memory_views = (1, args.views)
     facts = machine_facts()
     rng = np.random.default_rng(15)
     env = L.sky(**SKY, height=64, width=128)
@@ -295,6 +439,8 @@ def main():
         resolution=lres, width=lw, directions=ldirs,
         rows=bench_light(lvol, env, fit_cam, held_cam, (2, 3) if q else (2, 3, 4), ldirs,
                          rng)))
+    sky = L.sky(**dict(SKY, sun_dir=None), height=64, width=128)  # the sun: direct
+    result["light"]["sun"] = bench_sun(lvol, sky, fit_cam, held_cam, 3, ldirs, rng)
     finish_facts(facts)
     write_json(results_path("bench_inverse", q), result)
     result["density"] = bench_density(args, env)

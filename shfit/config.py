@@ -101,7 +101,11 @@ Sections and keys (defaults in brackets):
     ``checkpoint_every`` [1] (iterations between checkpoints): the density fit;
     ``origins`` [[]]: one camera origin per target (the ``[camera]`` settings otherwise;
     ``[camera] origin`` for a single target); ``pixel_weights`` ["all"]: ``"all"`` or
-    ``"coverage"`` (the light fit's pixels weighted by ``(1 - T_far)^2``).
+    ``"coverage"`` (the light fit's pixels weighted by ``(1 - T_far)^2``);
+    ``fit_sun_dir`` [false]: (``what = "light"`` with ``[light] sun_mode = "direct"``)
+    also recover the direct sun's direction (`shfit.inverse.fit_light`), starting from
+    ``sun_init`` ["scan"]: ``"scan"`` (the best of a coarse scan of directions) or
+    ``"config"`` (``[light] sun_dir``).
 ``[ablate]``
     ``sweep``: a table of ``"section.key" = [values...]`` (the product is run by
     ``shfit ablate``), e.g. ``sweep = { "sampling.count" = [100, 400], "fit.degree" = [1, 3] }``.
@@ -282,6 +286,8 @@ class InverseConfig:
     checkpoint_every: int = F(1, **_range(1))
     origins: tuple[tuple[float, float, float], ...] = F(())
     pixel_weights: str = F("all", **_choice("all", "coverage"))
+    fit_sun_dir: bool = F(False)
+    sun_init: str = F("scan", **_choice("scan", "config"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,6 +43,29 @@ diag(G)^-1/2``, i.e. each coefficient weighted by its column's norm)
 ``||dz|| / ||z|| <= sqrt(cond) * ||db|| / ||b||`` (``sqrt(cond)`` is the condition
 number of the design, ``cond`` that of its Gram): `LightFit.error_bound`.
 
+**Sun direction** (``fit_light(..., fit_sun_dir=True)``). With a direct sun
+(`shfit.sun`) of unknown direction ``s`` the image is linear in ``l`` and the sun's
+strength ``E`` but not in ``s``: its column is ``4π p(s·d) U_s(p)`` with
+``U_s = 1/(4π) Σ_n w_n T(x_n → s)`` over the view's camera samples (recorded once:
+`shfit.march.march_record`, the samples `shfit.render.transfer_images` shades) and
+``T`` the exact shadow march (`shfit.visibility.transmittance`, as `shfit.sun.SunExact`).
+*Variable projection*: for each ``s`` the linear unknowns are eliminated, leaving the
+projected residual ``(I - Q_s Q_s^T) b_w / ||b_w||`` (a QR of the weighted design per
+channel: its round-off is ``~eps ||b||``, where the normal equations' solution left
+1e-4 in float32 and stalled the solve 0.5 degrees off), and optimistix's
+Levenberg-Marquardt minimises it over two coordinates of the gnomonic chart at the
+starting guess ``s0`` (``s = normalise(s0 + u_0 e_1 + u_1 e_2)``: no pole, no radial
+null direction), ``jac="fwd"``: the march's ``jax.custom_jvp`` gives the forward
+derivative of ``T`` in the direction (the plain march's JVP). The starting guess is
+``sun_dir`` if given, else the candidate of smallest projected residual among
+`SUN_SCAN_DIRECTIONS` Fibonacci directions (one march of all of them). The light and
+the strength are then `fit_light`'s own linear solve at the recovered direction
+(`SunDirFit` records the solve). Accuracy: to first order the direction moves by at
+most ``||db_w|| / ||b_w|| / sigma_min`` radians (``sigma_min``: the projected
+residual's Jacobian's smallest singular value per radian,
+`SunDirFit.direction_sensitivity`); a noise-free image gives the direction to a few
+float32 ulps of the residual over ``sigma_min`` (tests/test_inverse.py).
+
 **Density from several views** (`fit_density`). Gradient descent on the mean squared
 image error over all views, through `shfit.render.render_image(..., differentiable=True)`
 (a ``lax.scan`` march over every sample, reverse-mode differentiable in the density):
@@ -80,6 +103,7 @@ image error over all views, through `shfit.render.render_image(..., differentiab
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -88,28 +112,36 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jaxtyping import Array, Float
 
-from .fields import DenseGrid
+from .fields import DenseGrid, Exact
 from .fit import GramFactor, factor_batched, solve_batched
 from .lighting import Environment, project_sh
+from .march import DEFAULT_RAY_CHUNK, check_chunk, march_record, segment, setup_rays
 from .phase import hg
 from .render import Camera, TransferImages, full_occupancy, render_image, transfer_images
-from .sh import sh_basis
-from .visibility import DEFAULT_STEP_VOXELS, transfer_at
-from .volume import Volume
+from .sh import fibonacci_rule, sh_basis
+from .visibility import DEFAULT_STEP_VOXELS, transfer_at, transmittance
+from .volume import Volume, default_step, is_concrete
 
 __all__ = [
     "LightFit",
+    "SunDirFit",
     "DensityFit",
     "DensityState",
     "fit_light",
+    "sun_channel_image",
+    "with_sun_channel",
     "fit_density",
     "image_loss",
     "transfer_grid",
     "default_schedule",
     "volume_mass",
     "RIDGE_ULPS",
+    "SUN_SCAN_DIRECTIONS",
+    "SUN_MAX_STEPS",
+    "SUN_TOL",
     "MIN_LEVEL_RESOLUTION",
     "TRANSFER_MODES",
     "DEFAULT_TRANSFER_RESOLUTION",
@@ -135,10 +167,57 @@ DEFAULT_TRANSFER_DIRECTIONS = 128
 #: Adam's moment decay rates and denominator epsilon (Mitsuba 3's and optax's defaults).
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
+#: The sun direction's starting guess when none is given: the best-fitting (smallest
+#: variable-projection residual) of this many Fibonacci directions, ~sqrt(4π/32) = 36
+#: degrees apart (the farthest point of the sphere is ~22 degrees from one of them).
+SUN_SCAN_DIRECTIONS = 32
+#: Levenberg-Marquardt steps on the sun direction (measured: 5-12 from 20-25 degrees).
+SUN_MAX_STEPS = 40
+#: Levenberg-Marquardt's rtol = atol on the chart coordinates (radians near the guess)
+#: and on the relative residual: 1e-5 rad = 6e-4 degrees, above float32's resolution
+#: of the residual (~eps32 / sigma_min, `SunDirFit.direction_sensitivity`).
+SUN_TOL = 1e-5
+#: Points per chunk of the sun's shadow march (`shfit.visibility.transmittance`'s
+#: ``chunk``): one direction per point, so a chunk is this many rays in flight.
+SUN_MARCH_CHUNK = 1024
 
 
 # --------------------------------------------------------------------------------------
 # Light
+
+
+@dataclasses.dataclass(frozen=True)
+class SunDirFit:
+    """The sun-direction solve of `fit_light` (``fit_sun_dir=True``; module docstring).
+
+    Attributes:
+        init_dir: the starting guess (unit, towards the sun).
+        init_rule: ``"given"`` (``sun_dir=``) or ``"scan"`` (the best of
+            `SUN_SCAN_DIRECTIONS` Fibonacci directions).
+        num_steps: Levenberg-Marquardt steps taken; result: optimistix's result name.
+        residual_init, residual: relative weighted RMS residual of the variable-projection
+            problem at the guess and at the solution.
+        moved_deg: angle between the guess and the solution (degrees).
+        sigma_min: smallest singular value of the projected residual's Jacobian in the
+            chart at the solution (per radian).
+        wall_s: seconds of the scan and the solve.
+    """
+
+    init_dir: tuple
+    init_rule: str
+    num_steps: int
+    result: str
+    residual_init: float
+    residual: float
+    moved_deg: float
+    sigma_min: float
+    wall_s: float
+
+    def direction_sensitivity(self, rel_data_error: float) -> float:
+        """First-order bound on the direction's error (radians) for a relative weighted
+        data error ``||db|| / ||b||``: ``rel_data_error / sigma_min`` (the projected
+        residual moves by at most the data error; Golub-Pereyra)."""
+        return float(rel_data_error / self.sigma_min) if self.sigma_min > 0 else math.inf
 
 
 class LightFit(eqx.Module):
@@ -155,6 +234,9 @@ class LightFit(eqx.Module):
         column_norms: ``(K,)`` or ``(3, K)`` ``sqrt(diag(G))``, the equilibration
             (``z = column_norms * l`` are the coordinates the bound is stated in); one
             more entry (last) for the sun's column.
+        sun_dir: ``(3,)`` unit vector towards the sun: the recovered one
+            (``fit_sun_dir=True``), the given one with a sun channel, else ``None``.
+        sun_fit: how the direction was recovered (`SunDirFit`), or ``None``.
     """
 
     light_sh: Float[Array, "K 3"]
@@ -163,6 +245,8 @@ class LightFit(eqx.Module):
     ridge: float = eqx.field(static=True)
     residual: float = eqx.field(static=True)
     column_norms: Array
+    sun_dir: Array | None = None
+    sun_fit: SunDirFit | None = eqx.field(static=True, default=None)
 
     @property
     def bands(self) -> int:
@@ -222,7 +306,8 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
               field_or_transfer_images, camera: Camera, *, bands: int | None = None,
               ridge: float | None = None, background: bool = True,
               weights: Float[Array, "H W"] | None = None, sun_dir=None,
-              phase_g: float = 0.0) -> LightFit:
+              phase_g: float = 0.0, fit_sun_dir: bool = False,
+              sun_step: float | None = None) -> LightFit:
     """Recover SH environment lighting from one image of a known medium.
 
     Args:
@@ -249,10 +334,21 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
             one more linear unknown; its column is ``4π p(s·d)`` times that channel, so
             ``sun_dir`` (towards the sun) is needed when ``phase_g != 0``. The SH part
             is the isotropic one (``phase_g`` only enters the sun's column).
+        fit_sun_dir: also recover the direct sun's *direction* (module docstring, "Sun
+            direction"): ``volume`` is needed (the sun's transmittance is marched for
+            each candidate direction), a sun channel of the transfer images is
+            ignored, and ``sun_dir`` is the starting guess (``None``: the best of a
+            coarse scan of `SUN_SCAN_DIRECTIONS` directions). The transfer images
+            must have been rendered with the default camera step and occupancy (their
+            samples are re-marched here).
+        sun_step: (``fit_sun_dir``) the sun's shadow-march step in world units
+            (default: the field's ``step`` for `shfit.fields.Exact`, which is what
+            `shfit.render.transfer_images` marches the sun with, else
+            `shfit.volume.default_step`).
 
     Returns:
         `LightFit` (``light_sh (K, 3)``, ``sun_strength``, ``cond``, ``ridge``,
-        ``residual``).
+        ``residual``, ``sun_dir``, ``sun_fit``).
     """
     img = _check_image(image, camera)
     if isinstance(field_or_transfer_images, TransferImages):
@@ -266,18 +362,36 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
             raise ValueError("volume=None: a volume is needed to render the transfer"
                              " images of a field")
         ti = transfer_images(volume, field_or_transfer_images, camera)
+    if not isinstance(fit_sun_dir, bool):
+        raise ValueError(f"fit_sun_dir={fit_sun_dir!r}: expected True or False")
+    if fit_sun_dir:
+        if volume is None:
+            raise ValueError("fit_sun_dir=True: volume=None; the sun's transmittance is"
+                             " marched through the volume for each candidate direction")
+        if ti.has_sun:  # the channel of another direction: re-marched below
+            ti = TransferImages(ti.transfer[..., :-1], ti.t_far, ti.dirs, ti.albedo,
+                                ti.samples, False)
+        if sun_step is None and isinstance(field_or_transfer_images, Exact):
+            sun_step = field_or_transfer_images.step
+        try:
+            sun_step = default_step(volume, sun_step)
+        except ValueError as e:
+            raise ValueError(f"sun_step: {e}") from None
+    elif sun_step is not None:
+        raise ValueError("sun_step=...: only used with fit_sun_dir=True")
     K = ti.transfer.shape[-1] - int(ti.has_sun)
     have = int(round(math.sqrt(K)))
     if have * have != K or K < 1:
         raise ValueError(f"field_or_transfer_images: {K} channels is not an SH count (L*L)")
     if ti.has_sun and phase_g != 0.0 and sun_dir is None:
         raise ValueError(f"phase_g={phase_g}: the sun's column needs sun_dir=...")
+    dir_known = sun_dir is not None or fit_sun_dir
     if sun_dir is not None:
         sd = np.asarray(sun_dir, np.float64)
         if sd.shape != (3,) or not np.all(np.isfinite(sd)) or np.linalg.norm(sd) == 0:
             raise ValueError(f"sun_dir={sun_dir!r}: expected a non-zero 3-vector")
         sun_dir = sd / np.linalg.norm(sd)
-    else:
+    elif not fit_sun_dir:
         sun_dir = np.array([0.0, 0.0, 1.0])  # unused by an isotropic phase
     if bands is not None and int(bands) != have:
         raise ValueError(f"bands={bands}: the transfer images have {have} bands ({K}"
@@ -287,7 +401,6 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
         ridge = RIDGE_ULPS * float(jnp.finfo(dt).eps)
     if not (isinstance(ridge, int | float) and math.isfinite(ridge) and ridge >= 0):
         raise ValueError(f"ridge={ridge!r}: expected a finite number >= 0")
-    P, t_far, Y, albedo, bg = _design(ti, have, background, sun_dir, float(phase_g))
     b = jnp.asarray(img.reshape(-1, 3), dt)
     if weights is None:
         w = jnp.ones(b.shape[:1], dt)
@@ -299,6 +412,11 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
                              f" {(camera.height, camera.width)} values >= 0, not all zero;"
                              f" got shape {w.shape}")
         w = jnp.asarray(w.reshape(-1), dt)
+    sun_fit = None
+    if fit_sun_dir:
+        sun_dir, sun_fit, ti = _fit_sun_direction(
+            volume, camera, ti, have, b, w, background, float(phase_g), sun_dir, sun_step)
+    P, t_far, Y, albedo, bg = _design(ti, have, background, sun_dir, float(phase_g))
     G, rhs = _light_normal_equations(P, t_far, Y, albedo, b, bg, w)
     grey = bool(np.all(np.asarray(albedo) == np.asarray(albedo)[0]))
     if grey:  # one factor for the three channels
@@ -315,7 +433,253 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
     den = jnp.linalg.norm(sw * b)
     res = float(jnp.linalg.norm(sw * (pred - b)) / jnp.where(den > 0, den, 1.0))
     sun = coeffs[K] if ti.has_sun else None
-    return LightFit(coeffs[:K], sun, float(cond), float(r_used), res, norms)
+    s_out = jnp.asarray(sun_dir, dt) if ti.has_sun and dir_known else None
+    return LightFit(coeffs[:K], sun, float(cond), float(r_used), res, norms, s_out, sun_fit)
+
+
+# --------------------------------------------------------------------------------------
+# The sun's direction (variable projection, Levenberg-Marquardt)
+
+
+def _camera_samples(volume: Volume, camera: Camera):
+    """The view's shading samples as `shfit.render.transfer_images` records them (the
+    default step and occupancy; `shfit.march.march_record`, the samples with
+    ``w_n > 0``, padded to a multiple of `SUN_MARCH_CHUNK`): pixel index ``(M,)``,
+    midpoint ``(M, 3)``, weight ``(M,)``."""
+    h = default_step(volume, None)
+    dt = volume.density.dtype
+    chunk = check_chunk("chunk", DEFAULT_RAY_CHUNK, camera.width * camera.height)
+    rays = setup_rays(volume, camera, h, None, chunk)
+    h_arr = jnp.asarray(h, dt)
+    pix, steps, ws = [], [], []
+    for c0 in range(0, rays.o.shape[0], chunk):
+        sl = slice(c0, c0 + chunk)
+        _, w_buf, i_buf, count = march_record(volume, rays.o[sl], rays.d[sl],
+                                              rays.t_start[sl], rays.t_end[sl], h_arr,
+                                              rays.max_steps)
+        w_np, cnt = np.asarray(w_buf), np.asarray(count)
+        r, k = np.nonzero(np.arange(w_np.shape[1])[None, :] < cnt[:, None])
+        pix.append(r + c0)
+        steps.append(np.asarray(i_buf)[r, k])
+        ws.append(w_np[r, k])
+    pix, steps, ws = np.concatenate(pix), np.concatenate(steps), np.concatenate(ws)
+    keep = pix < rays.n_pix
+    pix, steps, ws = pix[keep], steps[keep], ws[keep]
+    if pix.size == 0:
+        raise ValueError("fit_sun_dir=True: the volume covers no pixel of the camera"
+                         " (no sample to shade with the sun)")
+    # Padded to whole march chunks (static shapes: views of one size share the
+    # compiled solve); padded samples repeat the first one with weight 0.
+    pad = (-pix.size) % SUN_MARCH_CHUNK
+    pix = np.concatenate([pix, np.full(pad, pix[0])])
+    steps = np.concatenate([steps, np.full(pad, steps[0])])
+    ws = np.concatenate([ws, np.zeros(pad, ws.dtype)])
+    pj = jnp.asarray(pix)
+    x, _, _ = segment(rays.o[pj], rays.d[pj], rays.t_start[pj], rays.t_end[pj],
+                      jnp.asarray(steps, dt), h_arr)
+    return pj, x, jnp.asarray(ws, dt)
+
+
+def sun_channel_image(volume: Volume, camera: Camera, sun_dir, *,
+                      step: float | None = None) -> Float[Array, "H W"]:
+    """The direct sun's transfer channel of a view, ``1/(4π) Σ_n w_n T(x_n → sun)``
+    per pixel (what `shfit.render.transfer_images` appends with ``sun=`` and a
+    `shfit.sun.SunExact` of shadow-march step ``step``; the camera samples of the
+    default step and occupancy): ``(H, W)``. With `with_sun_channel` it relights a
+    view under a sun of another direction without re-rendering the SH channels."""
+    s = np.asarray(sun_dir, np.float64)
+    if s.shape != (3,) or not np.all(np.isfinite(s)) or np.linalg.norm(s) == 0:
+        raise ValueError(f"sun_dir={sun_dir!r}: expected a non-zero 3-vector")
+    s = s / np.linalg.norm(s)
+    pix, x, ws = _camera_samples(volume, camera)
+    T = transmittance(volume, x, jnp.asarray(s[None], x.dtype), step=step,
+                      chunk=SUN_MARCH_CHUNK)[:, 0]
+    U = jax.ops.segment_sum(ws * T, pix, num_segments=camera.height * camera.width)
+    return (U / (4 * math.pi)).reshape(camera.height, camera.width)
+
+
+def with_sun_channel(ti: TransferImages, channel: Float[Array, "H W"]) -> TransferImages:
+    """``ti`` with its sun channel (if any) replaced by ``channel`` (``has_sun``)."""
+    c = jnp.asarray(channel, ti.transfer.dtype)
+    if c.shape != ti.t_far.shape:
+        raise ValueError(f"channel: shape {c.shape}; expected the images' {ti.t_far.shape}")
+    base = ti.transfer[..., :-1] if ti.has_sun else ti.transfer
+    return TransferImages(jnp.concatenate([base, c[..., None]], axis=-1), ti.t_far, ti.dirs,
+                          ti.albedo, ti.samples, True)
+
+
+def _tangent_frame(s0):
+    """Two unit vectors orthogonal to the unit ``s0`` and to each other (numpy)."""
+    a = np.eye(3)[int(np.argmin(np.abs(s0)))]
+    e1 = a - (a @ s0) * s0
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(s0, e1)
+
+
+class _SunProblem(eqx.Module):
+    """The sun direction's variable-projection residuals (module docstring) as a PyTree
+    for optimistix: for a direction ``s(u)`` (the gnomonic chart at the guess ``s0``,
+    ``s = normalise(s0 + u_0 e_1 + u_1 e_2)``) the sun's channel ``U(s)`` is marched, the
+    SH light and the sun's strength are the weighted least-squares solution with that
+    column (one QR per channel), and the residuals
+    are ``sqrt(w) (X l - b) / ||sqrt(w) b||`` (`residual_of`)."""
+
+    volume: Volume
+    pix: Array  # (M,) samples' pixels
+    x: Array  # (M, 3) sample midpoints
+    ws: Array  # (M,) sample weights
+    P: Array  # (N, K) transfer images (SH channels)
+    t_far: Array
+    Y: Array  # (N, K) background basis
+    dirs: Array  # (N, 3)
+    albedo: Array  # (3,)
+    b: Array  # (N, 3)
+    bg: Array
+    w: Array  # (N,) pixel weights
+    s0: Array
+    e1: Array
+    e2: Array
+    scale: Array  # residual scale (1 / the Jacobian's largest singular value at s0)
+    g: float = eqx.field(static=True)
+    step: float = eqx.field(static=True)
+    n_steps: int = eqx.field(static=True)
+
+    def direction(self, u):
+        v = self.s0 + u[0] * self.e1 + u[1] * self.e2
+        return v / jnp.linalg.norm(v)
+
+    def sun_channel(self, T):
+        """``U = 1/(4π) Σ_n w_n T(x_n → sun)`` per pixel from ``T (M, ...)``."""
+        ws = self.ws.reshape(self.ws.shape + (1,) * (T.ndim - 1))
+        return jax.ops.segment_sum(ws * T, self.pix, num_segments=self.P.shape[0]) \
+            / (4 * math.pi)
+
+    def march(self, dirs):
+        return transmittance(self.volume, self.x, dirs, step=self.step,
+                             max_steps=self.n_steps, chunk=SUN_MARCH_CHUNK)
+
+    def residual_of(self, U, s):
+        """The projected residual ``(I - Q Q^T) b_w / ||b_w||`` of each channel (``Q``
+        from a QR of the weighted design ``X_w``): the weighted least-squares residual
+        for that sun column, with round-off ``~eps ||b||``. (The normal equations'
+        solution would leave ``~cond(G) eps`` in it, measured 1e-4 in float32, which
+        stalls the solve ~0.5 degrees from the truth; a ridge's rows would add its
+        penalty, which depends on the direction through the column's norm, and bias
+        it: measured 0.26 degrees. The final solve at the recovered direction is
+        `fit_light`'s own, ridge included.)"""
+        dt = self.P.dtype
+        col = U * 4 * math.pi * hg(self.dirs @ s, self.g)
+        P = jnp.concatenate([self.P, col[:, None]], axis=1)
+        Y = jnp.concatenate([self.Y, jnp.zeros((self.Y.shape[0], 1), dt)], axis=1)
+        sw = jnp.sqrt(self.w)
+        hi = jax.lax.Precision.HIGHEST
+
+        def one(a, bc):
+            q, _ = jnp.linalg.qr(sw[:, None] * (a * P + self.bg * self.t_far[:, None] * Y))
+            bw = sw * bc
+            return bw - jnp.matmul(q, jnp.matmul(q.T, bw, precision=hi), precision=hi)
+
+        r = jax.vmap(one, in_axes=(0, 1), out_axes=1)(self.albedo, self.b)
+        den = jnp.linalg.norm(sw[:, None] * self.b)
+        return (r / jnp.where(den > 0, den, 1.0)).reshape(-1)
+
+    def __call__(self, u, args=None):
+        s = self.direction(u)
+        return self.scale * self.residual_of(self.sun_channel(self.march(s[None])[:, 0]), s)
+
+
+_SUN_RESULTS = ("successful", "max_steps_reached", "nonlinear_max_steps_reached",
+                "nonlinear_divergence", "singular", "breakdown", "stagnation", "nonfinite")
+
+
+def _optx_result_name(result) -> str:
+    for name in _SUN_RESULTS:
+        item = getattr(optx.RESULTS, name, None)
+        if item is not None and bool(result == item):
+            return name
+    return str(optx.RESULTS[result])
+
+
+@eqx.filter_jit
+def _scan_residuals(problem: _SunProblem, cands):
+    """Relative residual norm of each candidate direction ``cands (D, 3)``: ``(D,)``."""
+    U = problem.sun_channel(problem.march(cands))  # (N, D)
+    return jax.vmap(lambda u, s: jnp.linalg.norm(problem.residual_of(u, s)),
+                    in_axes=(1, 0))(U, cands)
+
+
+@eqx.filter_jit
+def _sun_solve(problem: _SunProblem):
+    solver = optx.LevenbergMarquardt(rtol=SUN_TOL, atol=SUN_TOL)
+    u0 = jnp.zeros(2, problem.P.dtype)
+    return optx.least_squares(problem, solver, u0, max_steps=SUN_MAX_STEPS, throw=False)
+
+
+@eqx.filter_jit
+def _sun_jacobian(problem: _SunProblem, u):
+    return jax.jacfwd(problem)(u)
+
+
+def _fit_sun_direction(volume, camera, ti, bands, b, w, background, g, init, step):
+    """Recover the sun's direction (module docstring): returns the unit direction
+    (numpy), the `SunDirFit` and ``ti`` with the sun's channel at that direction."""
+    t0 = time.perf_counter()
+    if not is_concrete(volume.density):
+        raise ValueError("fit_sun_dir=True needs a concrete volume")
+    dt = ti.transfer.dtype
+    vol = Volume(jnp.asarray(volume.density, dt), jnp.asarray(volume.bbox_min, dt),
+                 jnp.asarray(volume.bbox_max, dt), volume.sigma_scale, volume.albedo)
+    pix, x, ws = _camera_samples(vol, camera)
+    P, t_far, Y, albedo, bg = _design(ti, bands, background, None, g)
+    diag = float(np.linalg.norm(np.asarray(vol.extent, np.float64)))
+    n_steps = max(1, int(math.ceil(diag / step)))
+
+    def problem_at(s0, scale=1.0):
+        e1, e2 = _tangent_frame(s0)
+        return _SunProblem(vol, pix, x, ws, P, t_far, Y, ti.dirs.reshape(-1, 3).astype(dt),
+                           albedo, b, bg, w, jnp.asarray(s0, dt), jnp.asarray(e1, dt),
+                           jnp.asarray(e2, dt), jnp.asarray(scale, dt), g, float(step),
+                           n_steps)
+
+    def sigma(problem, u):
+        J = np.asarray(_sun_jacobian(problem, u), np.float64)
+        return np.linalg.svd(J, compute_uv=False) if np.all(np.isfinite(J)) \
+            else np.array([math.nan])
+
+    if init is None:
+        cands = fibonacci_rule(SUN_SCAN_DIRECTIONS, dt)[0]
+        probe = problem_at(np.array([0.0, 0.0, 1.0]))
+        r = np.asarray(_scan_residuals(probe, cands), np.float64)
+        s0, rule = np.asarray(cands[int(np.nanargmin(r))], np.float64), "scan"
+    else:
+        s0, rule = np.asarray(init, np.float64), "given"
+    s0 = s0 / np.linalg.norm(s0)
+    u0 = jnp.zeros(2, dt)
+    # Scaled so the Jacobian is O(1) at the guess: the relative residual moves by only
+    # ~1e-3-1e-2 per radian, and Levenberg-Marquardt's first damping (1) would
+    # otherwise take a step below its tolerance and stop there.
+    s_max = float(sigma(problem_at(s0), u0)[0])
+    scale = 1.0 / s_max if np.isfinite(s_max) and s_max > 0 else 1.0
+    problem = problem_at(s0, scale)
+    r0 = float(jnp.linalg.norm(problem(u0))) / scale
+    sol = _sun_solve(problem)
+    u = jax.block_until_ready(sol.value)
+    s = problem.direction(u)
+    r1 = float(jnp.linalg.norm(problem(u))) / scale
+    if not (np.isfinite(r1) and r1 <= r0):  # never worse than the guess
+        u, s, r1 = u0, jnp.asarray(s0, dt), r0
+    s_np = np.asarray(s, np.float64)
+    s_np = s_np / np.linalg.norm(s_np)
+    # Sensitivity in the solution's own chart (at u = 0 the chart's coordinates are
+    # radians on the sphere to first order), unscaled.
+    sig = sigma(problem_at(s_np), u0)
+    U = problem.sun_channel(problem.march(jnp.asarray(s_np[None], dt))[:, 0])
+    ti_sun = with_sun_channel(ti, U.reshape(ti.t_far.shape))
+    moved = math.degrees(math.acos(float(np.clip(s_np @ s0, -1.0, 1.0))))
+    info = SunDirFit(tuple(float(v) for v in s0), rule, int(sol.stats["num_steps"]),
+                     _optx_result_name(sol.result), r0, r1, moved, float(sig[-1]),
+                     time.perf_counter() - t0)
+    return s_np, info, ti_sun
 
 
 # --------------------------------------------------------------------------------------
@@ -479,6 +843,50 @@ class DensityFit:
         return float(np.median(s)) if s else float("nan")
 
 
+class _LRU:
+    """A small least-recently-used map (the compiled gradients of recent problems)."""
+
+    def __init__(self, size: int):
+        self.size, self.items = size, {}
+
+    def get(self, key):
+        v = self.items.pop(key, None)
+        if v is not None:
+            self.items[key] = v
+        return v
+
+    def put(self, key, value):
+        self.items.pop(key, None)
+        self.items[key] = value
+        while len(self.items) > self.size:
+            self.items.pop(next(iter(self.items)))
+
+
+#: `fit_density`'s jitted value-and-gradient by problem content (`_problem_key`): a fit
+#: resumed from its checkpoint, or run again on the same targets, reuses the compiled
+#: function (the jit cache is per function object, and each call makes a new closure).
+_COMPILED = _LRU(2)
+
+
+def _problem_key(tgt, l_sh, background, lo, hi, sigma_scale, albedo, bands, transfer,
+                 transfer_resolution, transfer_directions, dt) -> tuple:
+    """Everything the loss closes over, as a hashable key (array contents by digest)."""
+
+    def digest(a):
+        a = np.ascontiguousarray(np.asarray(a))
+        return (a.shape, str(a.dtype), hashlib.sha256(a.tobytes()).hexdigest())
+
+    cams = tuple((tuple(np.asarray(c.origin, np.float64).tolist()),
+                  tuple(np.asarray(c.target, np.float64).tolist()), c.fov, c.width,
+                  c.height) for c, _ in tgt)
+    bg = ("light",) if isinstance(background, str) else ("env", digest(background.map))
+    return (cams, tuple(digest(im) for _, im in tgt), digest(l_sh), bg,
+            tuple(lo.tolist()), tuple(hi.tolist()), float(sigma_scale),
+            tuple(np.broadcast_to(np.asarray(albedo, np.float64), (3,)).tolist()),
+            int(bands), transfer, int(transfer_resolution), int(transfer_directions),
+            str(dt))
+
+
 def _check_targets(targets):
     if not isinstance(targets, list | tuple) or not targets:
         raise ValueError("targets: expected a non-empty list of (camera, image) pairs")
@@ -587,10 +995,12 @@ def fit_density(targets: Sequence[tuple[Camera, Array]], light, *, bbox,
         return image_loss(make_volume(theta), DenseGrid(values, lo_j, hi_j), l_sh, tgt,
                           background=background)
 
-    if transfer == "exact":
-        vg = jax.jit(jax.value_and_grad(loss_exact))
-    else:
-        vg = jax.jit(jax.value_and_grad(loss_fixed))
+    key = _problem_key(tgt, l_sh, background, lo, hi, sigma_scale, albedo, bands, transfer,
+                       transfer_resolution, transfer_directions, dt)
+    vg = _COMPILED.get(key)
+    if vg is None:  # one compiled gradient per problem (a resumed fit reuses it)
+        vg = jax.jit(jax.value_and_grad(loss_exact if transfer == "exact" else loss_fixed))
+        _COMPILED.put(key, vg)
 
     def fixed_transfer(theta):
         return transfer_grid(make_volume(theta), theta.shape[0], bands,
@@ -631,8 +1041,9 @@ def fit_density(targets: Sequence[tuple[Camera, Array]], light, *, bbox,
             state.level, state.step = level + 1, 0
     vol = make_volume(theta)
     vol = Volume(jnp.asarray(np.asarray(vol.density)), lo_j, hi_j, sigma_scale, albedo)
+    # The final loss by the compiled gradient's value (no second compilation).
     if transfer == "exact":
-        final = float(jax.jit(loss_exact)(theta))
+        final = float(vg(theta)[0])
     else:
-        final = float(jax.jit(loss_fixed)(theta, fixed_transfer(theta)))
+        final = float(vg(theta, fixed_transfer(theta))[0])
     return DensityFit(vol, np.asarray(state.loss), np.asarray(state.seconds), sched, final)

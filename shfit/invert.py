@@ -19,7 +19,13 @@ Outputs in ``DIR``:
   so a real sky, whose full-frequency radiance a few SH bands cannot fit, counts
   little: it generalises better to other views (experiments/bench_inverse.py, a
   held-out view relit, FLIP 0.029 / 0.021 at 3 / 4 bands against 0.061 / 0.033 with
-  ``"all"``), at the price of a worse fit of the sky in the target's own view.
+  ``"all"``), at the price of a worse fit of the sky in the target's own view. With a
+  direct sun (``[light] sun_mode = "direct"``) its strength is fitted too
+  (``sun_strength``, RGB), at ``[light] sun_dir``, or with ``[inverse] fit_sun_dir =
+  true`` at the direction recovered from the image (`shfit.inverse.fit_light`,
+  ``sun_init = "scan"`` or ``"config"`` for the guess); ``light_sh.json`` then also
+  holds ``"sun": {"dir": [x, y, z], "strength": [r, g, b]}`` and ``invert.json`` a
+  ``sun_fit`` record (the solve, and the angle to ``[light] sun_dir``).
 - ``what = "density"``: ``density.npz`` and ``density.vol`` (`shfit.io.save_volume`),
   ``loss.png`` (image loss per iteration), ``checkpoint.npz`` (the optimiser's state,
   written atomically every ``checkpoint_every`` iterations; a rerun after a kill resumes
@@ -31,7 +37,8 @@ Outputs in ``DIR``:
 
 Every file is written atomically. Bad input (no target, a missing or unreadable target,
 a target whose size is not the camera's, a count of ``origins`` that is not the count of
-targets) is a `shfit.config.ConfigError` naming the key or file: exit status 2.
+targets, ``fit_sun_dir`` without a direct sun or with ``what = "density"``) is a
+`shfit.config.ConfigError` naming the key or file: exit status 2.
 """
 
 from __future__ import annotations
@@ -55,12 +62,15 @@ from .inverse import (
     DensityState,
     fit_density,
     fit_light,
+    sun_channel_image,
     transfer_grid,
+    with_sun_channel,
 )
 from .io import atomic_write, save_volume
 from .lighting import pixel_directions, project_sh, sh_radiance
 from .metrics import image_metrics
 from .render import Camera, relight, render_image, transfer_images
+from .sun import Sun
 from .volume import Volume
 
 __all__ = ["run_invert", "load_targets", "CHECKPOINT"]
@@ -84,6 +94,12 @@ def load_targets(cfg: Config) -> tuple[list[Camera], list[np.ndarray], list[Path
         if not getattr(ic, key) > 0:
             raise ConfigError(f"{src}: [inverse] {key}: must be > 0; got"
                               f" {getattr(ic, key)!r}")
+    if ic.fit_sun_dir and ic.what != "light":
+        raise ConfigError(f"{src}: [inverse] fit_sun_dir: only with what = 'light'; got"
+                          f" what = {ic.what!r}")
+    if ic.fit_sun_dir and cfg.light.sun_mode != "direct":
+        raise ConfigError(f"{src}: [inverse] fit_sun_dir: needs [light] sun_mode = 'direct'"
+                          f" (a directional sun to recover); got {cfg.light.sun_mode!r}")
     if ic.what == "light" and cfg.scene.phase_g != 0.0:
         raise ConfigError(f"{src}: [scene] phase_g: what = 'light' fits the isotropic"
                           f" phase only (0); got {cfg.scene.phase_g}")
@@ -208,23 +224,37 @@ def _invert_light(cfg: Config, out: Path, cam: Camera, target, echo) -> dict:
         if not np.any(weights > 0):
             raise ConfigError(f"{cfg.source}: [inverse] pixel_weights = 'coverage': the"
                               " cloud covers no pixel of the camera; use 'all'")
-    fit = fit_light(target, vol, ti, cam, bands=bands, weights=weights,
-                    sun_dir=None if sun is None else sun.direction,
-                    phase_g=cfg.scene.phase_g if sun is not None else 0.0)
+    fit_dir = cfg.inverse.fit_sun_dir
+    if fit_dir:  # the guess: the scan's best direction, or the config's sun
+        sun_guess = sun.direction if cfg.inverse.sun_init == "config" else None
+    else:
+        sun_guess = None if sun is None else sun.direction
+    fit = fit_light(target, vol, ti, cam, bands=bands, weights=weights, sun_dir=sun_guess,
+                    phase_g=cfg.scene.phase_g if sun is not None else 0.0,
+                    fit_sun_dir=fit_dir, sun_step=field.step if fit_dir else None)
     t_fit = time.perf_counter() - t0
     sh = np.asarray(fit.light_sh, np.float64)
     doc = dict(bands=bands, sh=sh.tolist(), cond=fit.cond, ridge=fit.ridge,
                residual=fit.residual)
     if fit.sun_strength is not None:
         doc["sun_strength"] = np.asarray(fit.sun_strength, np.float64).tolist()
+        # the sun as fitted: its direction (towards the sun; recovered with
+        # fit_sun_dir, else the config's) and its RGB irradiance
+        doc["sun"] = dict(dir=np.asarray(fit.sun_dir, np.float64).tolist(),
+                          strength=doc["sun_strength"])
     atomic_write(out / "light_sh.json", to_json(doc) + "\n")
     H = cfg.light.map_height
     dirs = jnp.asarray(pixel_directions(H, 2 * H), jnp.float32)
     write_exr(out / "light.exr", np.asarray(sh_radiance(jnp.asarray(sh, jnp.float32), dirs)))
     guess = project_sh(build_light(cfg), bands)
     before = relight(ti, guess, sun=sun)
-    after = relight(ti, fit.light_sh,
-                    sun=None if sun is None else type(sun)(sun.direction, fit.sun_strength))
+    ti_after = ti
+    if fit_dir:  # the sun's channel at the recovered direction
+        ti_after = with_sun_channel(ti, sun_channel_image(vol, cam, np.asarray(fit.sun_dir),
+                                                          step=field.step))
+    after = relight(ti_after, fit.light_sh,
+                    sun=None if sun is None else Sun(np.asarray(fit.sun_dir, np.float64),
+                                                     np.maximum(fit.sun_strength, 0.0)))
     _write_image(out / "images", "before", before)
     _write_image(out / "images", "after", after)
     cloud = np.asarray(ti.t_far) < CLOUD_T_FAR  # pixels the cloud covers
@@ -235,13 +265,36 @@ def _invert_light(cfg: Config, out: Path, cam: Camera, target, echo) -> dict:
                cloud_rel_mse_before=_masked_rel_mse(before, target, cloud),
                cloud_rel_mse_after=_masked_rel_mse(after, target, cloud),
                transfer_images_s=t_ti, fit_s=t_fit)
+    if fit.sun_fit is not None:
+        sf = fit.sun_fit
+        sd = np.asarray(fit.sun_dir, np.float64)
+        rec["sun_fit"] = dict(dir=sd.tolist(), strength=doc["sun_strength"],
+                              init_dir=list(sf.init_dir), init_rule=sf.init_rule,
+                              num_steps=sf.num_steps, result=sf.result,
+                              residual_init=sf.residual_init, residual=sf.residual,
+                              moved_deg=sf.moved_deg, sigma_min=sf.sigma_min,
+                              wall_s=sf.wall_s,
+                              angle_to_config_deg=_angle_deg(sd, sun.direction))
     if echo:
         print(f"light: {bands} bands, cond {fit.cond:.3g}, residual {fit.residual:.3g};"
               f" against the target: FLIP {rec['before']['flip']:.4f} (before) ->"
               f" {rec['after']['flip']:.4f} (after), rel. MSE on the cloud's"
               f" {rec['cloud_pixels']} pixels {rec['cloud_rel_mse_before']:.3g} ->"
               f" {rec['cloud_rel_mse_after']:.3g}")
+        if fit.sun_fit is not None:
+            f = rec["sun_fit"]
+            print(f"sun: direction {np.round(f['dir'], 4).tolist()} ({f['init_rule']} guess,"
+                  f" moved {f['moved_deg']:.2f} deg in {f['num_steps']} steps, {f['result']});"
+                  f" {f['angle_to_config_deg']:.3f} deg from [light] sun_dir; strength"
+                  f" {np.round(f['strength'], 4).tolist()}")
     return rec
+
+
+def _angle_deg(a, b) -> float:
+    """Angle between two directions in degrees (float64, atan2: exact near 0)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
 
 
 def _invert_density(cfg: Config, out: Path, cams, images, chash: str, echo) -> dict:

@@ -14,8 +14,13 @@ Invariants:
 - the gradient `fit_density` follows (image loss through the differentiable renderer
   *and* the transfer of the same density) agrees with central finite differences at
   three voxels (float64);
+- a direct sun's direction is recovered by `fit_light(..., fit_sun_dir=True)` from a
+  guess 20 degrees away (and by the CLI from its coarse scan) to the float32 round-off
+  of the projected residual over its sensitivity, the light and the sun's strength then
+  to the light fit's own round-off;
 - ``shfit invert``: a light run writes ``light_sh.json`` (``bands``, ``sh`` in
-  ``sh_basis`` order) and ``light.exr`` and fits the target better than its guess; bad
+  ``sh_basis`` order; with ``fit_sun_dir`` also ``sun``) and ``light.exr`` and fits the
+  target better than its guess; bad
   input (a missing target, an unknown ``what``, a target of another size than the
   camera, no target) exits 2 with one line naming the key or file; a density run killed
   mid-way resumes from its checkpoint and does only the rest.
@@ -32,12 +37,16 @@ import pytest
 
 from shfit import lighting as L
 from shfit import scenes
+from shfit.fields import Exact
 from shfit.inverse import (
+    SUN_SCAN_DIRECTIONS,
     fit_density,
     fit_light,
     image_loss,
+    sun_channel_image,
     transfer_grid,
     volume_mass,
+    with_sun_channel,
 )
 from shfit.render import Camera, full_occupancy, relight, render_image, transfer_images
 from shfit.sun import Sun
@@ -65,6 +74,25 @@ MONOTONE_ITERATIONS = 10
 #: fails on a wrong gradient.
 FD_STEP = 1e-5
 FD_RTOL = 1e-6
+
+#: The direct sun of the sun-direction tests (towards the sun; RGB irradiance).
+SUN_TRUE = (0.4, 0.3, 0.85)
+SUN_E = (5.0, 4.5, 4.0)
+#: The given starting guess's angle from the true sun: about the covering radius of the
+#: coarse scan's `SUN_SCAN_DIRECTIONS` Fibonacci directions (~22 degrees at 32), i.e.
+#: as far as the scan's best candidate can be.
+SUN_INIT_OFFSET_DEG = 20.0
+#: A noise-free image gives the direction to the projected residual's float32 round-off
+#: over the residual's sensitivity: ``SUN_DIR_ULPS * eps32 / sigma_min`` radians
+#: (`SunDirFit.direction_sensitivity`); measured ratio 0.02-0.12 (8^3 and 12^3 blobs,
+#: given and scanned guesses), the factor 8 is headroom as for the light.
+SUN_DIR_ULPS = 8.0
+#: `sun_channel_image` against the sun channel of `transfer_images` (the same samples
+#: and shadow march, evaluated in other chunks): the march's early termination at
+#: ``tau = 16.6`` falls on the unrolled step grid, so a deeply shadowed sample can differ
+#: by up to ``exp(-16.6)`` in ``T`` (one pixel of the 8^3 blob: 1e-4 of its value);
+#: in norm measured 1e-7-1e-6.
+SUN_CHANNEL_RTOL = 1e-5
 
 BANDS = 3
 SKY = dict(zenith_rgb=(0.3, 0.5, 1.0), horizon_rgb=(1.0, 0.9, 0.8),
@@ -131,6 +159,78 @@ def test_light_with_direct_sun(light_problem):
     tol = LIGHT_ROUNDOFF_ULPS * EPS32 * fit.cond
     assert _rel(fit.light_sh, l_true) <= tol
     assert _rel(fit.sun_strength, jnp.asarray(sun.irradiance, jnp.float32)) <= tol
+
+
+def _angle(a, b) -> float:
+    """Angle between two directions in radians (float64, atan2: exact near 0)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    return math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b))
+
+
+def _rotated(s, deg):
+    """``s`` turned by ``deg`` degrees about an axis orthogonal to it."""
+    s = np.asarray(s, np.float64) / np.linalg.norm(s)
+    e = np.cross(s, (0.0, 0.0, 1.0))
+    e /= np.linalg.norm(e)
+    a = math.radians(deg)
+    return math.cos(a) * s + math.sin(a) * e
+
+
+@pytest.fixture(scope="module")
+def sun_problem():
+    """An 8^3 blob seen by a 10x10 view under an SH sky and a direct sun, its transfer
+    images the exact ones (`Exact`; the sun's channel the exact shadow march): the
+    model `fit_light` fits, so the truth is its exact solution. The shapes are those of
+    ``test_cli_invert_sun_direction`` (one compilation of the sun's solve serves both)."""
+    vol = scenes.gaussian_blob(8, sigma_scale=4.0, albedo=0.9).volume  # the config's
+    cam = Camera((0.0, -3.5, 0.8), fov=60.0, width=10, height=10)
+    sun = Sun(SUN_TRUE, SUN_E)
+    ti = transfer_images(vol, Exact(vol, 2, 16), cam, sun=sun)
+    l_true = L.project_sh(_sky(8, 16), 2)
+    return vol, cam, ti, sun, l_true
+
+
+@pytest.mark.slow
+def test_light_sun_direction_recovered(sun_problem):
+    """The sun's direction from a guess `SUN_INIT_OFFSET_DEG` away, to float32 round-off
+    over the residual's sensitivity; the light and the sun's strength then to the light
+    fit's own round-off."""
+    vol, cam, ti, sun, l_true = sun_problem
+    img = relight(ti, l_true, sun=sun)
+    guess = _rotated(sun.direction, SUN_INIT_OFFSET_DEG)
+    assert abs(math.degrees(_angle(guess, sun.direction)) - SUN_INIT_OFFSET_DEG) < 1e-6
+    fit = fit_light(img, vol, ti, cam, fit_sun_dir=True, sun_dir=guess)
+    sf = fit.sun_fit
+    assert sf.init_rule == "given" and sf.result == "successful"
+    assert 0.0 < sf.sigma_min and sf.residual < 1e-3 * sf.residual_init  # it moved, far
+    assert _angle(fit.sun_dir, sun.direction) <= sf.direction_sensitivity(SUN_DIR_ULPS * EPS32)
+    assert abs(sf.moved_deg - SUN_INIT_OFFSET_DEG) < 0.01
+    tol = LIGHT_ROUNDOFF_ULPS * EPS32 * fit.cond
+    assert _rel(fit.sun_strength, jnp.asarray(sun.irradiance, jnp.float32)) <= tol
+    assert _rel(fit.light_sh, l_true) <= tol
+    # The recovered sun relights the view: its channel is the images' own.
+    u = sun_channel_image(vol, cam, sun.direction)
+    assert _rel(u, ti.transfer[..., -1]) <= SUN_CHANNEL_RTOL
+    relit = relight(with_sun_channel(ti, sun_channel_image(vol, cam, fit.sun_dir)),
+                    fit.light_sh, sun=Sun(fit.sun_dir, fit.sun_strength))
+    assert _rel(relit, img) <= tol
+
+
+def test_light_sun_direction_bad_input(light_problem):
+    vol, cam, _, ti, l_true = light_problem
+    img = np.asarray(relight(ti, l_true))
+    with pytest.raises(ValueError, match="fit_sun_dir=True: volume=None"):
+        fit_light(img, None, ti, cam, fit_sun_dir=True)
+    with pytest.raises(ValueError, match="fit_sun_dir='yes'"):
+        fit_light(img, vol, ti, cam, fit_sun_dir="yes")
+    with pytest.raises(ValueError, match="sun_step=...: only used with fit_sun_dir"):
+        fit_light(img, vol, ti, cam, sun_step=0.1)
+    with pytest.raises(ValueError, match="sun_dir="):
+        fit_light(img, vol, ti, cam, fit_sun_dir=True, sun_dir=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="sun_step: step="):
+        fit_light(img, vol, ti, cam, fit_sun_dir=True, sun_step=-1.0)
+    assert SUN_SCAN_DIRECTIONS >= 8  # the scan is a scan
 
 
 def test_light_noise_within_condition_bound(light_problem):
@@ -303,6 +403,68 @@ def test_cli_invert_light(invert_light_cfg, tmp_path, capsys):
     for name in ("target", "before", "after"):
         assert (out / "images" / f"{name}.png").is_file()
     assert "cond" in stdout
+
+
+def _sun_config(tmp_path, sun_problem):
+    """`INVERT_TINY` with ``sun_problem``'s blob and a direct sun (the truth as the
+    config's [light] sun), the target that problem's image, ``fit_sun_dir = true``
+    with the scan's guess."""
+    from shfit.images import write_exr
+
+    _, _, ti, sun, l_true = sun_problem
+    write_exr(tmp_path / "target.exr", np.asarray(relight(ti, l_true, sun=sun)))
+    text = INVERT_TINY.replace("sigma_scale = 1.5", "sigma_scale = 4.0")
+    text = text.replace("map_height = 8", "map_height = 8\nsun_mode = \"direct\"\n"
+                        f"sun_dir = {list(SUN_TRUE)}\nsun_strength = 1.0")
+    text = text.replace('what = "light"', 'what = "light"\nfit_sun_dir = true\n'
+                        'sun_init = "scan"')
+    p = tmp_path / "sun.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.slow
+def test_cli_invert_sun_direction(sun_problem, tmp_path, capsys):
+    """``fit_sun_dir = true``: the scan's guess, the solve, the recovered sun in
+    ``light_sh.json`` (``"sun": {"dir", "strength"}``, the other keys unchanged) and
+    ``invert.json``; the target is the CLI's own model (exact transfer, 16 directions),
+    so the direction comes back to round-off."""
+    import json
+
+    cfg = _sun_config(tmp_path, sun_problem)
+    out = tmp_path / "out"
+    code, stdout, err = _cli(["invert", cfg, "--out", out], capsys)
+    assert code == 0, err
+    doc = json.loads((out / "light_sh.json").read_text())
+    assert {"bands", "sh", "cond", "ridge", "residual", "sun_strength"} <= set(doc)
+    assert doc["bands"] == 2 and np.asarray(doc["sh"]).shape == (4, 3)
+    assert doc["sun"]["strength"] == doc["sun_strength"]
+    rec = json.loads((out / "invert.json").read_text())
+    sf = rec["sun_fit"]
+    assert sf["init_rule"] == "scan" and sf["dir"] == doc["sun"]["dir"]
+    assert sf["moved_deg"] > 0.0
+    tol = math.degrees(SUN_DIR_ULPS * EPS32 / sf["sigma_min"])
+    assert sf["angle_to_config_deg"] <= tol
+    assert math.degrees(_angle(doc["sun"]["dir"], SUN_TRUE)) <= tol
+    assert _rel(jnp.asarray(doc["sun"]["strength"]), jnp.asarray(SUN_E)) < 1e-2
+    assert rec["after"]["flip"] < rec["before"]["flip"]
+    assert "sun: direction" in stdout
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (('what = "light"', 'what = "light"\nfit_sun_dir = true'),
+     "[inverse] fit_sun_dir: needs [light] sun_mode = 'direct'"),
+    (('what = "light"', 'what = "density"\nfit_sun_dir = true'),
+     "[inverse] fit_sun_dir: only with what = 'light'"),
+    (('what = "light"', 'what = "light"\nfit_sun_dir = "yes"'), "[inverse] fit_sun_dir"),
+    (('what = "light"', 'what = "light"\nsun_init = "guess"'), "[inverse] sun_init"),
+])
+def test_cli_invert_sun_bad_input(invert_light_cfg, tmp_path, capsys, edit, needle):
+    cfg, _ = invert_light_cfg
+    cfg.write_text(cfg.read_text().replace(*edit))
+    code, _, err = _cli(["invert", cfg, "--out", tmp_path / "bad"], capsys)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and needle in err, err
 
 
 @pytest.mark.parametrize("edit, needle", [
