@@ -46,7 +46,10 @@ Sections and keys (defaults in brackets):
 ``[dense]``
     ``resolution`` [32]: an int (along the longest axis) or ``[gx, gy, gz]``;
     ``method`` ["sweep"]: ``sweep`` (the fast grid method) or ``naive`` (march from every
-    node, the paper's baseline); ``enabled`` [true].
+    node, the paper's baseline); ``enabled`` [true]; ``storage_dtype`` ["float32"] or
+    ``"float16"``: the baseline grid's (and its sun grid's) storage, evaluated in float32
+    (its own key, so the baseline and the fits are measured in either dtype and the
+    dense stage's cache follows it).
 ``[sampling]``
     ``strategy`` ["isosurface"]; ``count`` [400]; ``seed`` [0]; ``threshold`` [0.1];
     ``inside_fraction`` [0.3]; ``outside_fraction`` [0.15]; ``refine`` ["none"]: ``lm``,
@@ -76,7 +79,9 @@ Sections and keys (defaults in brackets):
     ranks at most ``grid_resolution``, ``r_sh`` at most ``bands**2``; measured on the
     default scene, configs/README.md) by HOSVD and weighted ALS; ``"tucker_samples"``:
     the same model fitted straight to the scattered samples (no dense grid);
-    ``storage_dtype`` ["float32"] or ``"float16"`` (Tucker fields; evaluated in float32).
+    ``storage_dtype`` ["float32"] or ``"float16"``: what every fitted field stores
+    (polynomial coefficients, MLS samples, local cells, Tucker factors, and the fitted
+    sun transmittance) in, evaluated in float32 (`shfit.fields`).
 ``[render]``
     ``step`` [0.5]: camera-ray march step in voxels; ``reference_directions`` [512];
     ``methods`` [["reference", "exact_sh", "dense", "fitted"]]: what to render;
@@ -216,6 +221,7 @@ class DenseConfig:
     resolution: int | tuple[int, int, int] = F(32, **_range(2, 1024))
     method: str = F("sweep", **_choice("sweep", "naive"))
     enabled: bool = F(True)
+    storage_dtype: str = F("float32", **_choice("float32", "float16"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .fields import DenseGrid
+from .fields import DenseGrid, check_storage_dtype
 from .sh import sh_basis, sphere_rule
 from .visibility import DEFAULT_DIRECTIONS, transfer_at
 from .volume import Volume, default_step, flat_lookup, padded_flat, ray_box
@@ -246,14 +246,18 @@ def sweep_lookups(volume: Volume, resolution, *, directions: int = DEFAULT_DIREC
     return int(np.prod(res)) * int(np.ceil(delta / step).sum())
 
 
-def dense_field(volume: Volume, resolution, bands: int, *, method: str = "sweep", **kw):
+def dense_field(volume: Volume, resolution, bands: int, *, method: str = "sweep",
+                storage_dtype: str = "float32", **kw):
     """A `shfit.fields.DenseGrid` over the volume's box, built by ``method``
-    (``"sweep"``: `dense_grid_sweep`; ``"naive"``: `dense_grid_naive`)."""
+    (``"sweep"``: `dense_grid_sweep`; ``"naive"``: `dense_grid_naive`), stored in
+    ``storage_dtype`` (``"float32"``: the volume's dtype when that is float64, or
+    ``"float16"``; evaluated in float32: `shfit.fields.TransferField.with_storage`)."""
+    check_storage_dtype(storage_dtype, "dense_field: storage_dtype")
     if method == "sweep":
         values = dense_grid_sweep(volume, resolution, bands, **kw)
     elif method == "naive":
         values = dense_grid_naive(volume, resolution, bands, **kw)
     else:
         raise ValueError(f"dense_field(method={method!r}): expected 'sweep' or 'naive'")
-    return DenseGrid(values, volume.bbox_min, volume.bbox_max)
+    return DenseGrid(values, volume.bbox_min, volume.bbox_max).with_storage(storage_dtype)
 

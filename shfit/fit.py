@@ -44,6 +44,13 @@ Fields (all `shfit.fields.TransferField`, jittable ``eval`` chunked over points)
   samples with a Wendland C2 kernel (`fit_mls`).
 - `LocalPoly`: a partition of unity of local fits on a coarse sparse grid of cells
   that exist only where samples (or density) are (`fit_local`).
+
+Storage (``storage_dtype``, `shfit.fields`' one mechanism): the coefficients (MLS: the
+normalised samples, their values and weights) are stored in float16 or float32 and
+cast to float32 on read inside the jitted ``eval``; the error bound is
+`shfit.fields.TransferField.float16_error_bound` with the basis' amplification
+`basis_amplification` (global, local) or the local fits' Lebesgue constant
+(`MLS.lebesgue`).
 """
 
 from __future__ import annotations
@@ -52,6 +59,7 @@ import dataclasses
 import functools
 import math
 import warnings
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -60,7 +68,7 @@ import numpy as np
 from jax.scipy.linalg import lu_factor, lu_solve
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .fields import TransferField
+from .fields import TransferField, check_storage_dtype, compute_dtype, float16_rounding, read
 from .volume import Volume
 
 __all__ = [
@@ -74,6 +82,8 @@ __all__ = [
     "fit_local",
     "poly_exponents",
     "poly_basis",
+    "basis_amplification",
+    "basis_sup",
     "axis_tables",
     "num_terms",
     "unit_box",
@@ -201,6 +211,36 @@ def poly_basis(u: Float[ArrayLike, "... 3"], degree: int, basis: str = "legendre
     ex = _exponents(int(degree))
     T = axis_tables(u, int(degree), basis)
     return T[..., 0, ex[:, 0]] * T[..., 1, ex[:, 1]] * T[..., 2, ex[:, 2]]
+
+
+def basis_amplification(degree: int, basis: str = "legendre") -> float:
+    """``A = sup_{u in [-1, 1]^3} Σ_j |φ_j(u)|`` of `poly_basis`: how much a change
+    ``δ`` in every coefficient can move the polynomial (the float16 storage bound,
+    `shfit.fields`). Scaled Legendre: ``|P_k| <= 1`` with equality at ``u = 1``, so
+    ``A = Σ_{a+b+c<=d} sqrt((2a+1)(2b+1)(2c+1))`` (1, 6.2, 21.9, 58.3 for d = 0..3, 1244 at d = 8);
+    monomial: ``A = m`` (``u = 1``)."""
+    return float(np.sum(basis_sup(degree, basis)))
+
+
+def basis_sup(degree: int, basis: str = "legendre") -> np.ndarray:
+    """``sup_{u in [-1, 1]^3} |φ_j(u)|`` per basis function ``(m,)`` (float64):
+    ``sqrt((2a+1)(2b+1)(2c+1))`` (scaled Legendre), 1 (monomial)."""
+    _check_degree(degree)
+    _check_basis(basis)
+    ex = _exponents(int(degree))
+    if basis == "monomial":
+        return np.ones(ex.shape[0])
+    return np.sqrt(np.prod(2.0 * ex + 1.0, axis=1))
+
+
+def _poly_f16_bound(coeffs, degree, basis) -> float:
+    """``max_r Σ_j sup|φ_j| δ(c_jr)`` over the columns of ``coeffs`` ``(..., m_g, R)``
+    (its leading ``m_g`` basis functions; leading axes: cells): the float16 bound of a
+    polynomial, at most `basis_amplification` times the largest ``δ``."""
+    c = np.asarray(coeffs, np.float64)
+    sup = basis_sup(degree, basis)[: c.shape[-2]]
+    return float(np.max(np.einsum("m,...mr->...r", sup, float16_rounding(c)))) if c.size \
+        else 0.0
 
 
 def unit_box(points: Float[ArrayLike, "n 3"]) -> tuple[Array, Array]:
@@ -463,8 +503,10 @@ def _bands_of(value_shape):
 
 
 def _fold(a, light):
-    """``a (..., K) @ light (K, 3)``: values folded with a light (`fold_light`)."""
-    return jnp.einsum("...k,kc->...c", a, light.astype(a.dtype))
+    """``a (..., K) @ light (K, 3)``: stored values folded with a light (`fold_light`),
+    in the compute dtype (`shfit.fields.read`)."""
+    a = read(a)
+    return jnp.einsum("...k,kc->...c", a, jnp.asarray(light).astype(a.dtype))
 
 
 def _nbytes(*arrays):
@@ -496,14 +538,18 @@ class GlobalPoly(TransferField):
     degree: int = eqx.field(static=True)
     basis: str = eqx.field(static=True, default="legendre")
     chunk: int = eqx.field(static=True, default=DEFAULT_POINTS_PER_CHUNK)
+    _stored: ClassVar[tuple[str, ...]] = ("coeffs",)
 
     def eval(self, points: Float[ArrayLike, "n 3"]) -> Float[Array, "n ..."]:
-        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
-        return _eval_jit(self, jnp.asarray(points, self.coeffs.dtype))
+        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``), in the compute
+        dtype (float32 for float16 storage). Jitted."""
+        return _eval_jit(self, jnp.asarray(points, compute_dtype(self.coeffs.dtype)))
 
     def _eval(self, points):
-        out = _chunked(lambda x: poly_basis((x - self.centre) / self.half, self.degree,
-                                            self.basis) @ self.coeffs,
+        dt = points.dtype  # the compute dtype: geometry read in it too
+        c, centre, half = (read(a, dt) for a in (self.coeffs, self.centre, self.half))
+        out = _chunked(lambda x: poly_basis((x - centre) / half, self.degree,
+                                            self.basis) @ c,
                        points, min(self.chunk, max(points.shape[0], 1)))
         return out.reshape((points.shape[0],) + self.value_shape)
 
@@ -515,6 +561,17 @@ class GlobalPoly(TransferField):
     @property
     def storage_bytes(self) -> int:
         return _nbytes(self.coeffs, self.centre, self.half)
+
+    @property
+    def float16_amplification(self) -> float:
+        """`basis_amplification` on the sample box (``|u| <= 1``)."""
+        return basis_amplification(self.degree, self.basis)
+
+    def float16_error_bound(self) -> float:
+        """``max_r Σ_j sup|φ_j| δ(c_jr)`` on the sample box: the per-coefficient form
+        of `shfit.fields.TransferField.float16_error_bound` (at most ``A`` times the
+        largest coefficient's ``δ``)."""
+        return _poly_f16_bound(self.coeffs, self.degree, self.basis)
 
     @property
     def bands(self) -> int:
@@ -530,14 +587,15 @@ class GlobalPoly(TransferField):
         light_sh = jnp.asarray(light_sh)
         if self.value_shape != (light_sh.shape[0],):
             return None
-        return dataclasses.replace(self, coeffs=self.coeffs @ light_sh.astype(self.coeffs.dtype),
+        return dataclasses.replace(self, coeffs=_fold(self.coeffs, light_sh),
                                    value_shape=(3,))
 
 
 def fit_polynomial(points: ArrayLike, values: ArrayLike,
                    degree: int, *, basis: str = "legendre", ridge: float | None = None,
                    weights: ArrayLike | None = None,
-                   normalise: bool = True, chunk: int = DEFAULT_POINTS_PER_CHUNK) -> GlobalPoly:
+                   normalise: bool = True, chunk: int = DEFAULT_POINTS_PER_CHUNK,
+                   storage_dtype: str = "float32") -> GlobalPoly:
     """The paper's global least-squares polynomial fit of every SH coefficient.
 
     (Array arguments are annotated ``ArrayLike`` and validated here, so bad shapes get
@@ -556,6 +614,9 @@ def fit_polynomial(points: ArrayLike, values: ArrayLike,
             coordinates, only to show why one should not).
         chunk: samples per assembly chunk (static); the result does not depend on it
             beyond round-off.
+        storage_dtype: ``"float32"`` (a float64 fit stays float64) or ``"float16"``:
+            the coefficients' storage (`shfit.fields.TransferField.with_storage`),
+            evaluated in float32.
 
     Returns:
         A `GlobalPoly` with ``.eval``, ``.cond``, ``.residual``, ``.storage_bytes``.
@@ -572,6 +633,7 @@ def fit_polynomial(points: ArrayLike, values: ArrayLike,
     fn = "fit_polynomial"
     _check_degree(degree)
     _check_basis(basis)
+    check_storage_dtype(storage_dtype, f"{fn}: storage_dtype")
     ridge = _check_ridge(fn, ridge)
     chunk = _check_chunk(chunk)
     points, values, weights, value_shape = _check_inputs(fn, points, values, weights)
@@ -597,7 +659,7 @@ def fit_polynomial(points: ArrayLike, values: ArrayLike,
             f" ridge of {float(ridge_used):.3g} * trace/m (fitted values stay close to the"
             " least-squares ones; coefficients are not unique)",
             cond=float(cond), ridge=float(ridge_used)), stacklevel=2)
-    return field
+    return field.with_storage(storage_dtype)
 
 
 def fit_polynomial_in_box(points: Float[ArrayLike, "n 3"], values: Float[ArrayLike, "n K"],
@@ -694,19 +756,47 @@ class MLS(TransferField):
     ridge: float = eqx.field(static=True, default=LOCAL_RIDGE)
     chunk: int = eqx.field(static=True, default=256)
     sample_weights: Float[Array, " n"] | None = None
+    _stored: ClassVar[tuple[str, ...]] = ("samples", "values", "sample_weights")
 
-    def _eval_with_cond(self, points, with_cond=True):
-        points = jnp.asarray(points, self.values.dtype)
-        q = (points - self.centre) / self.half
-        limit = cond_limit(self.values.dtype)
-        return _chunked(lambda x: _mls_chunk(x, self.samples, self.values, self.neighbors,
+    @property
+    def _compute_dtype(self):
+        return compute_dtype(self.values.dtype)
+
+    def _eval_with_cond(self, points, with_cond=True, values=None):
+        dt = self._compute_dtype
+        points = jnp.asarray(points, dt)
+        q = (points - self.centre.astype(dt)) / self.half.astype(dt)
+        limit = cond_limit(dt)
+        samples, sw = read(self.samples, dt), read(self.sample_weights, dt)
+        values = read(self.values, dt) if values is None else values
+        return _chunked(lambda x: _mls_chunk(x, samples, values, self.neighbors,
                                              self.degree, self.margin, self.ridge, limit,
-                                             with_cond, self.sample_weights),
+                                             with_cond, sw),
                         q, min(self.chunk, max(points.shape[0], 1)))
 
     def eval(self, points: Float[ArrayLike, "n 3"]) -> Float[Array, "n ..."]:
-        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
-        return _eval_jit(self, jnp.asarray(points, self.values.dtype))
+        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``), in the compute
+        dtype (float32 for float16 storage). Jitted."""
+        return _eval_jit(self, jnp.asarray(points, self._compute_dtype))
+
+    @property
+    def float16_amplification(self) -> float:
+        """MLS has no one amplification: its float16 bound is the local fits'
+        Lebesgue constant at each query (`lebesgue`) times the rounding of the values
+        and of the positions (``|∇y|``), `shfit.fields`."""
+        raise NotImplementedError("MLS: the float16 bound is MLS.lebesgue(q) * (δ(y) +"
+                                  " |∇_u y|_1 δ(u)) at each query (shfit.fields)")
+
+    def lebesgue(self, points: Float[ArrayLike, "q 3"]) -> Float[Array, " q"]:
+        """The local fits' Lebesgue constant ``Λ(q) = Σ_i |a_i(q)|`` at ``points``
+        ``(q, 3)``, with ``eval(q) = Σ_i a_i(q) y_i`` (the fit is linear in the sample
+        values ``y``): how much a change in the stored values can move the field
+        (`shfit.fields`, float16 storage). Evaluates the fit of the identity, so
+        ``O(q n^2)``: a diagnostic for small ``n``."""
+        n = self.samples.shape[0]
+        a, _ = self._eval_with_cond(points, with_cond=False,
+                                    values=jnp.eye(n, dtype=self._compute_dtype))
+        return jnp.sum(jnp.abs(a), -1)
 
     def _eval(self, points):
         v, _ = self._eval_with_cond(points, with_cond=False)
@@ -716,7 +806,7 @@ class MLS(TransferField):
     def cond(self) -> float:
         """Largest local condition number over (up to 256 of) the sample positions."""
         n = self.samples.shape[0]
-        sel = self.samples[:: max(1, n // 256)]
+        sel = read(self.samples[:: max(1, n // 256)])
         _, c = self._eval_with_cond(sel * self.half + self.centre)
         return float(jnp.max(c))
 
@@ -745,7 +835,7 @@ class MLS(TransferField):
 def fit_mls(points: ArrayLike, values: ArrayLike, *,
             degree: int = 1, neighbors: int = 32, margin: float = 1.2,
             ridge: float = LOCAL_RIDGE, chunk: int = 256,
-            weights: ArrayLike | None = None) -> MLS:
+            weights: ArrayLike | None = None, storage_dtype: str = "float32") -> MLS:
     """A moving-least-squares field over the samples (nothing is solved until ``eval``).
 
     Args:
@@ -759,8 +849,11 @@ def fit_mls(points: ArrayLike, values: ArrayLike, *,
         chunk: queries per chunk at evaluation (memory ``~ chunk * n``).
         weights: ``(n,)`` sample weights ``>= 0`` (not all zero) multiplying each local
             fit's kernel weights; stored with the samples (default: none).
+        storage_dtype: ``"float32"`` or ``"float16"``: the stored normalised samples,
+            values and weights (as `fit_polynomial`).
     """
     fn = "fit_mls"
+    check_storage_dtype(storage_dtype, f"{fn}: storage_dtype")
     if degree not in (1, 2):
         raise ValueError(f"{fn}: degree={degree!r}: expected 1 or 2")
     points, values, sw, value_shape = _check_inputs(fn, points, values, weights)
@@ -774,7 +867,7 @@ def fit_mls(points: ArrayLike, values: ArrayLike, *,
     centre, half = unit_box(points)
     return MLS((points - centre) / half, values, centre, half, value_shape, int(degree),
                int(neighbors), float(margin), float(ridge), _check_chunk(chunk),
-               None if weights is None else sw / jnp.mean(sw))
+               None if weights is None else sw / jnp.mean(sw)).with_storage(storage_dtype)
 
 
 # ---------------------------------------------------------------------- LocalPoly
@@ -838,10 +931,13 @@ class LocalPoly(TransferField):
     chunk: int = eqx.field(static=True, default=4096)
     coeffs_hi: Array | None = None
     degrees: tuple | None = eqx.field(static=True, default=None)
+    _stored: ClassVar[tuple[str, ...]] = ("coeffs", "coeffs_hi", "background")
 
     def _eval_chunk(self, x):
+        dt = x.dtype  # the compute dtype: geometry and the gathered cells read in it
+        grid_lo, cell_size = self.grid_lo.astype(dt), self.cell_size.astype(dt)
         dims = jnp.asarray(self.index.shape)
-        g = (x - self.grid_lo) / self.cell_size - 0.5
+        g = (x - grid_lo) / cell_size - 0.5
         g0 = jnp.floor(g)
         t = jnp.clip(g - g0, 0.0, 1.0)
         lo_w, hi_w = _smooth_hat_pair(t)  # (Q, 3)
@@ -855,24 +951,28 @@ class LocalPoly(TransferField):
         w_axes = jnp.where(offs[None] == 1, hi_w[:, None, :], lo_w[:, None, :])
         w = jnp.prod(w_axes, -1) * valid  # (Q, 8)
         cid = jnp.where(valid, cid, 0)
-        centre = self.grid_lo + (gi.astype(x.dtype) + 0.5) * self.cell_size
-        u = (x[:, None, :] - centre) / (self.scale[cid][..., None] * self.cell_size)
+        centre = grid_lo + (gi.astype(dt) + 0.5) * cell_size
+        u = (x[:, None, :] - centre) / (self.scale[cid][..., None].astype(dt) * cell_size)
         P = poly_basis(u, self.degree, self.basis)  # (Q, 8, m), graded: nested degrees
         m1 = self.coeffs.shape[1]
-        local = jnp.einsum("qcm,qcmr->qcr", P[..., :m1], self.coeffs[cid])
+        local = jnp.einsum("qcm,qcmr->qcr", P[..., :m1], read(self.coeffs[cid], dt))
         if self.coeffs_hi is not None:
             m2 = self.coeffs_hi.shape[1]
             local = jnp.concatenate(
-                [local, jnp.einsum("qcm,qcmr->qcr", P[..., :m2], self.coeffs_hi[cid])], -1)
+                [local, jnp.einsum("qcm,qcmr->qcr", P[..., :m2],
+                                   read(self.coeffs_hi[cid], dt))], -1)
         wsum = jnp.sum(w, -1)
         blended = jnp.einsum("qc,qcr->qr", w, local) / jnp.where(wsum > 0, wsum, 1.0)[:, None]
-        bg = poly_basis((x - self.background.centre) / self.background.half,
-                        self.background.degree, self.background.basis) @ self.background.coeffs
+        bg = poly_basis((x - self.background.centre.astype(dt))
+                        / self.background.half.astype(dt),
+                        self.background.degree, self.background.basis
+                        ) @ read(self.background.coeffs, dt)
         return jnp.where((wsum > 0)[:, None], blended, bg)
 
     def eval(self, points: Float[ArrayLike, "n 3"]) -> Float[Array, "n ..."]:
-        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``). Jitted."""
-        return _eval_jit(self, jnp.asarray(points, self.coeffs.dtype))
+        """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``), in the compute
+        dtype (float32 for float16 storage). Jitted."""
+        return _eval_jit(self, jnp.asarray(points, compute_dtype(self.coeffs.dtype)))
 
     def _eval(self, points):
         v = _chunked(self._eval_chunk, points, min(self.chunk, max(points.shape[0], 1)))
@@ -892,6 +992,22 @@ class LocalPoly(TransferField):
         hi = () if self.coeffs_hi is None else (self.coeffs_hi,)
         return (_nbytes(self.coeffs, *hi, self.scale, self.index, self.grid_lo,
                         self.cell_size) + self.background.storage_bytes)
+
+    @property
+    def float16_amplification(self) -> float:
+        """`basis_amplification` of the cells' degree (the blend is convex and each
+        cell is read at ``|u| <= 1``), at least the background's."""
+        return max(basis_amplification(self.degree, self.basis),
+                   self.background.float16_amplification)
+
+    def float16_error_bound(self) -> float:
+        """The largest per-cell polynomial bound (``max_r Σ_j sup|φ_j| δ(c_jr)`` over
+        every cell and block: the blend is convex) or the background's."""
+        b = [_poly_f16_bound(self.coeffs, self.degree, self.basis),
+             self.background.float16_error_bound()]
+        if self.coeffs_hi is not None:
+            b.append(_poly_f16_bound(self.coeffs_hi, self.degree, self.basis))
+        return max(b)
 
     @property
     def bands(self) -> int:
@@ -1045,7 +1161,7 @@ def fit_local(points: ArrayLike, values: ArrayLike, *,
               basis: str = "legendre", ridge: float = LOCAL_RIDGE,
               min_samples: int | None = None,
               weights: ArrayLike | None = None,
-              chunk: int = 1024) -> LocalPoly:
+              chunk: int = 1024, storage_dtype: str = "float32") -> LocalPoly:
     """A partition of unity of local polynomial fits: the model that models only what
     a scene needs.
 
@@ -1084,8 +1200,11 @@ def fit_local(points: ArrayLike, values: ArrayLike, *,
         min_samples: samples a cell needs before it borrows.
         weights: ``(n,)`` sample weights.
         chunk: samples per assembly chunk (static).
+        storage_dtype: ``"float32"`` or ``"float16"``: every cell's and the
+            background's coefficients (as `fit_polynomial`).
     """
     fn = "fit_local"
+    check_storage_dtype(storage_dtype, f"{fn}: storage_dtype")
     degrees = _check_local_degree(fn, degree)
     _check_basis(basis)
     if not (np.isfinite(overlap) and 1.0 <= overlap <= 1.5):
@@ -1195,4 +1314,4 @@ def fit_local(points: ArrayLike, values: ArrayLike, *,
             f" {limit:.0e} (max {float(jnp.max(cond)):.3g}) after borrowing up to {k}"
             " nearest samples, and were regularised",
             cond=float(jnp.max(cond)), ridge=float(jnp.max(ridge_used))), stacklevel=2)
-    return field
+    return field.with_storage(storage_dtype)

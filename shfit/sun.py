@@ -115,8 +115,10 @@ class SunGrid(SunTransmittance):
             raise ValueError(f"SunGrid(values=...) must be (gx, gy, gz); got {self.values.shape}")
 
     def eval(self, points):
-        points = jnp.asarray(points, self.values.dtype)
-        return trilinear(self.values[..., None], self.bbox_min, self.bbox_max, points)[..., 0]
+        # float16 storage: corners gathered as stored, weighted in float32 (cast on read)
+        points = jnp.asarray(points, jnp.promote_types(self.values.dtype, jnp.float32))
+        return trilinear(self.values[..., None], self.bbox_min.astype(points.dtype),
+                         self.bbox_max.astype(points.dtype), points)[..., 0]
 
     @property
     def storage_bytes(self) -> int:

@@ -75,7 +75,9 @@ diagonal) and the proximal ridge. Init: the first ``r`` DCT-II vectors of each a
 ``U_sh`` from the weighted PCA of the values. The sweep with the lowest weighted misfit
 is returned.
 
-float16 storage (``storage_dtype="float16"``). Core (scaled by ``s``) and factors are
+float16 storage (``storage_dtype="float16"``, `shfit.fields`' one mechanism: the
+stored attributes are named in ``_stored``, cast by
+`shfit.fields.TransferField.astype`). Core (scaled by ``s``) and factors are
 stored in float16 and evaluated in float32 (``s`` and the box stay float32). Each
 stored value ``x`` becomes ``x~`` with ``|x~ - x| <= FP16_UNIT_ROUNDOFF |x| +
 FP16_SUBNORMAL_ERROR`` (round to nearest: relative ``2^-11`` for normal numbers,
@@ -90,6 +92,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -97,7 +100,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .fields import DenseGrid, FoldedGrid, TransferField
+from .fields import (
+    FP16_SUBNORMAL_ERROR,
+    FP16_UNIT_ROUNDOFF,
+    STORAGE_DTYPES,
+    DenseGrid,
+    FoldedGrid,
+    TransferField,
+    check_storage_dtype,
+    compute_dtype,
+    storage_dtype_for,
+)
 from .fit import GramFactor, factor_batched, solve_batched
 
 __all__ = [
@@ -118,7 +131,6 @@ __all__ = [
     "FP16_SUBNORMAL_ERROR",
 ]
 
-STORAGE_DTYPES = ("float32", "float16")
 #: Weighted ALS sweeps after HOSVD (`tucker_from_grid`).
 DEFAULT_ITERATIONS = 6
 #: ALS sweeps of the fit from scattered samples (`tucker_from_samples`).
@@ -131,10 +143,6 @@ PROX_RIDGE = 1e-6
 #: spatial factor's normal system (a node row with no sample near it follows its
 #: neighbours).
 DEFAULT_SMOOTHNESS = 1e-2
-#: Unit round-off of float16 (11-bit significand, round to nearest).
-FP16_UNIT_ROUNDOFF = 2.0 ** -11
-#: Largest rounding error of a float16 subnormal (half its spacing 2^-24).
-FP16_SUBNORMAL_ERROR = 2.0 ** -25
 #: `TuckerField.fold_light` / `render_grid` expand the field into a grid for the march up
 #: to this size (64 MB: 3 channels of a 256^3 grid; K = 16 channels of a 64^3 grid are
 #: 16.8 MB).
@@ -153,10 +161,6 @@ _COND_MAX = 256
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _compute_dtype(dtype):
-    return jnp.promote_types(dtype, jnp.float32)
 
 
 def _axis_weights(coord, lo, hi, g):
@@ -245,10 +249,10 @@ def check_rank(rank, shape) -> tuple[int, int, int, int]:
     return r
 
 
-def _check_storage(storage_dtype):
-    if storage_dtype not in STORAGE_DTYPES:
-        raise ValueError(f"storage_dtype={storage_dtype!r}: expected one of {STORAGE_DTYPES}")
-    return jnp.dtype(storage_dtype)
+def _check_storage(storage_dtype, dt):
+    """`shfit.fields.storage_dtype_for`: float16, or the fit's dtype (float32/64)."""
+    check_storage_dtype(storage_dtype)
+    return storage_dtype_for(storage_dtype, dt)
 
 
 # --------------------------------------------------------------------------- the field
@@ -282,6 +286,7 @@ class TuckerField(TransferField):
     n_bands: int = eqx.field(static=True)
     cond: Array | None = None
     objective: Array | None = None
+    _stored: ClassVar[tuple[str, ...]] = ("core", "U_x", "U_y", "U_z", "U_sh")
 
     def __check_init__(self):
         r = self.core.shape
@@ -307,12 +312,13 @@ class TuckerField(TransferField):
         return int(self.U_sh.shape[0])
 
     @property
-    def storage_dtype(self) -> str:
-        return jnp.dtype(self.core.dtype).name
-
-    @property
     def compute_dtype(self):
-        return _compute_dtype(self.core.dtype)
+        return compute_dtype(self.core.dtype)
+
+    def float16_error_bound(self) -> float:
+        """The largest entry of `float16_error_bound` (trilinear reads of the grid are
+        convex, so this bounds ``eval`` too)."""
+        return float(np.max(float16_error_bound(self)))
 
     @property
     def bands(self) -> int:
@@ -411,14 +417,6 @@ class TuckerField(TransferField):
             return None
         return DenseGrid(_decompress_jit(self), self.bbox_min.astype(dt),
                          self.bbox_max.astype(dt))
-
-    def astype(self, storage_dtype: str) -> TuckerField:
-        """The same field stored in ``storage_dtype`` (``"float32"``, ``"float16"``, or
-        ``"float64"``); the scale and box keep their dtype."""
-        dt = jnp.dtype(storage_dtype)
-        return eqx.tree_at(lambda f: (f.core, f.U_x, f.U_y, f.U_z, f.U_sh), self,
-                           tuple(a.astype(dt) for a in (self.core, self.U_x, self.U_y,
-                                                        self.U_z, self.U_sh)))
 
 
 @eqx.filter_jit
@@ -669,7 +667,7 @@ def _finish(core, Us, cw_sqrt, lo, hi, bands, storage, cond, objective):
     core = core / s
     st = storage if storage is not None else dt
     return TuckerField(core.astype(st), *(U.astype(st) for U in Us),
-                       jnp.asarray(s, _compute_dtype(dt)), lo, hi, bands,
+                       jnp.asarray(s, compute_dtype(dt)), lo, hi, bands,
                        cond=cond, objective=objective)
 
 
@@ -702,9 +700,7 @@ def tucker_from_grid(grid: Float[ArrayLike, "gx gy gz K"], box, rank: Sequence[i
     """
     G = _check_grid(grid)
     dt = G.dtype
-    st = _check_storage(storage_dtype)
-    if st == jnp.float32 and dt == jnp.float64:
-        st = jnp.dtype(jnp.float64)
+    st = _check_storage(storage_dtype, dt)
     rank = check_rank(rank, G.shape)
     if not isinstance(iterations, int | np.integer) or iterations < 0:
         raise ValueError(f"tucker_from_grid: iterations={iterations!r}: expected an int >= 0")
@@ -886,9 +882,7 @@ def tucker_from_samples(points: Float[ArrayLike, "n 3"], values: Float[ArrayLike
         bad = int(jnp.sum(~jnp.isfinite(a)))
         if bad:
             raise ValueError(f"{who}: {name} holds {bad} NaN/Inf values")
-    st = _check_storage(storage_dtype)
-    if st == jnp.float32 and dt == jnp.float64:
-        st = jnp.dtype(jnp.float64)
+    st = _check_storage(storage_dtype, dt)
     lo, hi = _check_box(box, dt, who)
     shape = grid_shape(np.asarray(lo), np.asarray(hi), grid_resolution)
     rank = check_rank(rank, shape + (K,))

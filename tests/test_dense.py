@@ -73,3 +73,20 @@ def test_dense_field():
     np.testing.assert_allclose(f.eval(nodes), f.values.reshape(-1, 9), atol=1e-5)
     with pytest.raises(ValueError, match="method"):
         D.dense_field(vol, 6, 2, method="fast")
+    # [dense] storage_dtype: the same grid stored in float16, half the bytes, read in float32
+    h = D.dense_field(vol, 6, 3, directions=64, method="sweep", storage_dtype="float16")
+    assert h.values.dtype == jnp.float16 and 2 * h.storage_bytes == f.storage_bytes
+    np.testing.assert_array_equal(np.asarray(h.values), np.asarray(f.values.astype(jnp.float16)))
+    assert h.eval(nodes).dtype == jnp.float32
+    with pytest.raises(ValueError, match="storage_dtype"):
+        D.dense_field(vol, 6, 3, directions=64, storage_dtype="half")
+
+
+def test_bad_dense_storage_dtype_exits_2_with_one_line(tmp_path, capsys):
+    from shfit.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[dense]\nstorage_dtype = "float8"\n')
+    code = main(["run", str(cfg), "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "[dense] storage_dtype" in err

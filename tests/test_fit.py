@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from numpy.polynomial import legendre
 
-from shfit.fields import TransferField
+from shfit.fields import FP16_UNIT_ROUNDOFF, TransferField, float16_rounding
 from shfit.fit import (
     COND_LIMIT_F32,
     COND_LIMIT_F64,
@@ -32,6 +32,7 @@ from shfit.fit import (
     GramFactor,
     IllConditionedFitWarning,
     LocalPoly,
+    basis_amplification,
     factor_batched,
     fit_local,
     fit_mls,
@@ -63,6 +64,8 @@ TOL_CLUSTER_F32 = 2e-2
 TOL_REPRO_F64 = 1e-9
 #: ... in float32 (the local fits' small systems, cond <= ~1e3).
 TOL_REPRO_F32 = 2e-4
+#: float64 round-off of two evaluations of the same sums, relative to max|value|.
+ROUND_TRIP_SLACK_F64 = 1e-12
 
 
 def _fit(case, dtype=np.float64, **kw):
@@ -511,3 +514,92 @@ def test_local_occupancy_creates_cells_only_where_density_is():
     assert H.rel_err(f.eval(inside), H.polynomial_values(inside.astype(np.float64), 1)) < 1e-3
     far = np.full((2, 3), 0.9, np.float32)  # no active cell: the global background
     np.testing.assert_allclose(f.eval(far), f.background.eval(far), rtol=1e-6)
+
+
+# --------------------------------------------------------------------- float16 storage
+
+
+def test_mls_float16_round_trip_within_lebesgue_bound(x64):
+    """MLS stores its normalised samples and their values. For data the local degree
+    reproduces (linear ``y = a + B x``), the fit read back from float16 is exactly the
+    fit of ``y~_i = L(u~_i) + ∇_u L · (u_i - u~_i) + ρ_i`` at the rounded positions
+    ``u~``, which reproduces ``L``, so ``|Δ(q)| <= Λ(q) (|∇_u L|_1 max δ(u) + max δ(y))``
+    with ``Λ`` the Lebesgue constant of the rounded fit (`MLS.lebesgue`)."""
+    rng = np.random.default_rng(11)
+    p = rng.uniform(-1, 1, (150, 3)) * (2.0, 1.0, 0.5) + (0.3, -0.2, 0.1)
+    a, B = rng.normal(size=4), rng.normal(size=(3, 4))
+    lin = lambda x: a + x @ B  # noqa: E731
+    f = fit_mls(p, lin(p), degree=1, neighbors=16, ridge=0.0)
+    h = f.astype("float16")
+    assert h.storage_dtype == "float16" and h.samples.dtype == jnp.float16
+    f32 = f.astype("float32")  # storage halves against float32 (geometry kept)
+    assert f32.storage_bytes - h.storage_bytes == (f32.samples.nbytes + f32.values.nbytes) // 2
+    q = rng.uniform(-0.9, 0.9, (100, 3)) * (2.0, 1.0, 0.5) + (0.3, -0.2, 0.1)
+    assert h.eval(q).dtype == jnp.float32
+    back = h.astype("float64")
+    d = np.abs(np.asarray(back.eval(q)) - lin(q)).max(-1)
+    grad_u = np.abs(B * np.asarray(f.half)[:, None]).sum(0).max()  # |∇_u L|_1, worst channel
+    du = float16_rounding(f.samples).max()
+    dy = float16_rounding(f.values).max()
+    lam = np.asarray(back.lebesgue(q))
+    assert np.all(lam >= 1 - 1e-9)  # reproduces constants: Σ a_i = 1
+    bound = lam * (grad_u * du + dy)
+    assert np.all(d <= bound + ROUND_TRIP_SLACK_F64 * np.abs(lin(q)).max())
+    assert d.max() > 0.05 * bound.max()  # and a bound near the error, not vacuous
+
+
+def test_legendre_keeps_coefficients_o1_monomials_lose_more(x64):
+    """A smooth field fitted at degree 6 on its unit box: Legendre coefficients stay
+    below the field's size (measured max|c| / max|f| 0.53), monomial ones do not (1.96);
+    float16 storage moves the field by 3.1e-4 (Legendre) vs 1.4e-3 (monomial) of its
+    max, both within their stated bounds (`basis_amplification`: 462 / 84 for the
+    bases' functions summed at the box corner)."""
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-1, 1, (3000, 3))
+    v = np.stack([np.exp(-2 * np.sum((p - 0.3) ** 2, 1)),
+                  np.sin(2 * p[:, 0] + p[:, 1]) * np.cos(p[:, 2])], 1)
+    q = rng.uniform(-1, 1, (2000, 3))
+    err, cmax = {}, {}
+    for basis in ("legendre", "monomial"):
+        f = fit_polynomial(p, v, 6, basis=basis)
+        fq = np.asarray(f.eval(q))
+        d = np.abs(np.asarray(f.astype("float16").astype("float64").eval(q)) - fq).max()
+        bound = f.float16_error_bound()
+        assert d <= bound + ROUND_TRIP_SLACK_F64 * np.abs(fq).max()
+        assert bound <= basis_amplification(6, basis) * FP16_UNIT_ROUNDOFF \
+            * float(np.abs(f.coeffs).max()) * (1 + 1e-6)
+        err[basis], cmax[basis] = d / np.abs(fq).max(), float(np.abs(f.coeffs).max())
+    assert cmax["legendre"] <= np.abs(v).max() < cmax["monomial"]
+    assert err["legendre"] < err["monomial"]
+
+
+def test_storage_dtype_argument_of_every_fitter():
+    p, v = _poly_data(n=300, degree=1, dtype=np.float32)
+    for fit in (lambda **kw: fit_polynomial(p, v, 2, **kw), lambda **kw: fit_mls(p, v, **kw),
+                lambda **kw: fit_local(p, v, cells=2, degree=1, **kw)):
+        f = fit(storage_dtype="float16")
+        assert f.storage_dtype == "float16" and f.eval(p[:5]).dtype == jnp.float32
+        with pytest.raises(ValueError, match="storage_dtype"):
+            fit(storage_dtype="float8")
+
+
+def test_fit_model_storage_dtype_and_bad_config_exits_2(tmp_path, capsys):
+    from shfit.cli import main
+    from shfit.config import config_from_dict
+    from shfit.experiment import fit_model
+    from shfit.volume import Volume
+
+    p, v = _poly_data(n=300, degree=1, dtype=np.float32)
+    vol = Volume(np.ones((4, 4, 4), np.float32), (-1, -1, -1), (1, 1, 1))
+    cfg = config_from_dict({"fit": {"storage_dtype": "float16", "cells": 2,
+                                    "local_degree": 1}})
+    for model in ("global", "mls", "local"):
+        f = fit_model(model, cfg, p, v, vol)
+        assert f.storage_dtype == "float16", model
+    assert fit_model("global", cfg, p, v, vol, storage_dtype="float32").storage_dtype \
+        == "float32"
+    path = tmp_path / "c.toml"
+    path.write_text('[fit]\nstorage_dtype = "half"\n')
+    code = main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "[fit] storage_dtype" in err
