@@ -20,7 +20,10 @@ Per cloud and g (docs/design.md, physics: bounces):
 
 1. **Precompute.** The methods' multiple-scattering grid at the config's ``[dense]``
    resolution ``R`` (what ``shfit run`` gives the dense grid and the fitted models): its
-   seed (the dense SH sweep and the sun's transmittance sweep, `_common.timed`), then
+   seed (the dense SH sweep and the sun's transmittance sweep, `_common.timed`; for
+   g > 0 also those of the similarity relation's reduced medium,
+   `shfit.multiscatter.reduced_medium`, whose isotropic bounces the chain iterates, and
+   the forward transfer ``t* - t`` shaded with HG from bounce 2 on), then
    the bounce operator `shfit.multiscatter.bounce` applied ``M - 1`` times
    (``--converged``, 24; 8 with ``--quick``). Each bounce is one call of the same
    compiled operator: its cost is the median (min-max) of the compiled calls of that
@@ -56,7 +59,6 @@ Per cloud and g (docs/design.md, physics: bounces):
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import sys
 import time
@@ -98,19 +100,14 @@ QUICK_BOUNCES = (1, 2, 3, 4, 5, 6)
 REF_GRID_BOUNCES = 8
 
 
-def _ms_phase_kw(g: float) -> dict | None:
-    """The keywords that give `shfit.multiscatter` the phase ``g`` ({} for g = 0), or
-    None when it takes none (bounces of an anisotropic phase not implemented)."""
+def _bounce_medium(volume, g: float):
+    """The medium the bounces 2..N iterate in: the volume itself at ``g = 0``, else
+    `shfit.multiscatter.reduced_medium` (the similarity relation; the volume itself for
+    ``g < 0``), or None when `shfit.multiscatter` has none (g != 0 not implemented)."""
     if g == 0.0:
-        return {}
-    params = inspect.signature(msc.multiple_scattering).parameters
-    return {"phase_g": g} if "phase_g" in params else None
-
-
-def _sig(fn, kw: dict) -> dict:
-    """``kw`` restricted to ``fn``'s keywords."""
-    p = inspect.signature(fn).parameters
-    return {k: v for k, v in kw.items() if k in p}
+        return volume
+    red = getattr(msc, "reduced_medium", None)
+    return None if red is None else red(volume, g)
 
 
 def _rel_abs(img, ref, mask) -> float:
@@ -143,16 +140,29 @@ def _chain(vol, seed, count: int, kw: dict) -> tuple[list, dict]:
                      per_call_s=[run0] + secs)
 
 
-def _seed(setup, res, repeats):
-    """The dense SH sweep and the sun's sweep at ``res`` (timed): the bounce chain's
-    seed ``(gx, gy, gz, K + 1)`` and the timings."""
-    vol, kw = setup.volume, setup.transfer_kw
+def _sweeps(setup, vol, res, repeats):
+    """The dense SH sweep and the sun's sweep of ``vol`` at ``res`` (timed):
+    ``(gx, gy, gz, K + 1)`` and the timings."""
+    kw = setup.transfer_kw
     t_sh = C.timed(lambda: dense_grid_sweep(vol, res, setup.bands, **kw), repeats)
     t_sun = C.timed(lambda: sun_transmittance_grid(vol, res, setup.sun.direction,
                                                    step=setup.vis_step), repeats)
     seed = jnp.concatenate([t_sh.result, t_sun.result[..., None]], axis=-1)
     return seed, dict(dense_sweep=t_sh.record("run_s"), sun_sweep=t_sun.record("run_s"),
                       seed_s=t_sh.median_s + t_sun.median_s)
+
+
+def _seed(setup, red, res, repeats):
+    """The single-scattering transfer ``t`` of the medium (with the sun's ``T``) at
+    ``res``, the bounce chain's seed (``t`` itself, or with a reduced medium ``red``
+    its ``t*``) and the forward transfer ``t* - t`` (None at g = 0); the timings: the
+    seed's cost is every sweep the bounces need."""
+    one, t1 = _sweeps(setup, setup.volume, res, repeats)
+    if red is setup.volume:
+        return one, one, None, t1
+    seed, t2 = _sweeps(setup, red, res, repeats)
+    return one, seed, seed - one, dict(single=t1, reduced=t2,
+                                       seed_s=t1["seed_s"] + t2["seed_s"])
 
 
 def _fields(setup, grid, K):
@@ -192,8 +202,8 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     if setup.sun is None:
         raise SystemExit(f"bench_bounces: {SCENES[name]} has no direct sun")
     vol, cam, K = setup.volume, setup.camera, setup.bands ** 2
-    pkw = _ms_phase_kw(g)
-    bkw = dict(**setup.transfer_kw, **pkw)
+    red = _bounce_medium(vol, g)
+    bkw = setup.transfer_kw
     lit = dict(phase_g=g, sun=setup.sun)
     M = args.converged
     Ns = [n for n in args.bounces if n <= M]
@@ -203,8 +213,8 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
           f" {args.size}^2, M = {M}")
 
     # 1. precompute on the methods' grid: the seed, then M - 1 bounces
-    seed, seed_t = _seed(setup, res, repeats)
-    per, chain_t = _chain(vol, seed, M - 1, _sig(msc.bounce, bkw))
+    single, seed, fwd, seed_t = _seed(setup, red, res, repeats)
+    per, chain_t = _chain(red, seed, M - 1, bkw)
     C.log(f"  seed {seed_t['seed_s']:.2f} s; bounce {chain_t['bounce_s']:.3f} s"
           f" ({chain_t['bounce_min_s']:.3f}-{chain_t['bounce_max_s']:.3f}, compile"
           f" {chain_t['compile_s']:.1f} s)")
@@ -215,14 +225,24 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
         vol, setup.env, cam, directions=cfg.render.reference_directions,
         shadow_step=setup.vis_step, **lit, **setup.render_kw), repeats=0)
     ss = np.asarray(ref_t.result, np.float64)
-    mkw = dict(**setup.render_kw, **pkw)
+    mkw = setup.render_kw
+    # the diffuse bounces with the isotropic phase; the forward part (g > 0) with HG
     bimg = [np.asarray(msc.ms_image(vol, t, setup.light_sh, cam, sun=setup.sun, **mkw),
                        np.float64) for t in per]
+    fimg = 0.0 if fwd is None else np.asarray(msc.ms_image(
+        vol, fwd, setup.light_sh, cam, sun=setup.sun, phase_g=g, **mkw), np.float64)
     ms_t = C.timed(lambda: msc.ms_image(vol, per[0], setup.light_sh, cam, sun=setup.sun,
                                         **mkw), repeats)
-    one = _fields(setup, seed, K)
+    one = _fields(setup, single, K)
     nmax = max(Ns)
-    folded = _fields(setup, seed + sum(per[1:nmax - 1], per[0]), K) if nmax > 1 else one
+    # what shfit run folds into the dense grid: the diffuse bounces (g = 0) or the
+    # forward part (g > 0; the diffuse ones are then the separate ms_image)
+    if nmax == 1:
+        folded = one
+    elif fwd is None:
+        folded = _fields(setup, single + sum(per[1:nmax - 1], per[0]), K)
+    else:
+        folded = _fields(setup, single + fwd, K)
 
     def dense_render(f):
         return lambda: render.render_image(vol, f[0], setup.light_sh, cam,
@@ -236,7 +256,9 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
                    **{k: t.record("render_s") for k, t in rt.items()})
 
     # 3. errors: N bounces against M (converged)
-    cum = np.cumsum(np.stack([np.zeros_like(ss)] + bimg), axis=0)  # cum[n-1]: bounces 2..n
+    # cum[n-1]: bounces 2..n (the forward part counts from bounce 2)
+    cum = np.cumsum(np.stack([np.zeros_like(ss)] + bimg), axis=0)
+    cum[1:] += fimg
     _, d = cam.rays()
     bg = np.asarray(setup.env.radiance(d), np.float64)
     upto_M = ss + cum[M - 1]
@@ -265,7 +287,8 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     for N in Ns:
         extra = cum[N - 1]
         row = dict(N=N, bounce_s=None if N == 1 else chain_t["per_call_s"][N - 2],
-                   precompute_s=seed_t["seed_s"] + (N - 1) * chain_t["bounce_s"],
+                   precompute_s=(seed_t.get("single", seed_t)["seed_s"] if N == 1 else
+                                 seed_t["seed_s"] + (N - 1) * chain_t["bounce_s"]),
                    mean_bounce_radiance=None if N == 1 else means[N - 2],
                    truncation=_errors(ss + extra, conv, mask),
                    dense=_errors(dense_ss + extra, conv, mask),
@@ -285,10 +308,13 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     if not args.no_reference_grid:
         nr = min(REF_GRID_BOUNCES, M)
         C.log(f"  reference grid {ref_res}: seed + {nr - 1} bounces ...")
-        rseed, rseed_t = _seed(setup, ref_res, 1)
-        rper, rchain_t = _chain(vol, rseed, nr - 1, _sig(msc.bounce, bkw))
+        _, rseed, rfwd, rseed_t = _seed(setup, red, ref_res, 1)
+        rper, rchain_t = _chain(red, rseed, nr - 1, bkw)
         rimg = np.asarray(msc.ms_image(vol, sum(rper[1:], rper[0]), setup.light_sh, cam,
                                        sun=setup.sun, **mkw), np.float64)
+        if rfwd is not None:
+            rimg = rimg + np.asarray(msc.ms_image(vol, rfwd, setup.light_sh, cam,
+                                                  sun=setup.sun, phase_g=g, **mkw))
         ref_n = ss + rimg
         ref_grid = dict(resolution=list(ref_res), bounces=nr, **rseed_t, **rchain_t,
                         methods_grid_vs_reference_grid=_errors(ss + cum[nr - 1], ref_n,
@@ -416,7 +442,7 @@ def main(argv=None):
             if name == "wdas" and not C.WDAS.is_file():
                 clouds.append(dict(scene=name, phase_g=g, skipped=f"{C.WDAS} is absent"))
                 continue
-            if _ms_phase_kw(g) is None:
+            if g != 0 and not hasattr(msc, "reduced_medium"):
                 clouds.append(dict(scene=name, phase_g=g, skipped="shfit.multiscatter takes"
                                    " no phase_g (bounces of an anisotropic phase)"))
                 continue
