@@ -28,6 +28,8 @@ from .lighting import Environment as Environment
 from .lighting import project_sh as project_sh
 from .lighting import sky as sky
 from .metrics import image_error as image_error
+from .octree import OctreePoly as OctreePoly
+from .octree import fit_octree as fit_octree
 from .reference import render_reference as render_reference
 from .render import render_image as render_image
 from .render import transfer_images as transfer_images

@@ -53,6 +53,7 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from . import fit, lighting, metrics, render
+from . import octree as oc
 from . import refine as rf
 from . import tucker as tk
 from . import weights as wts
@@ -449,6 +450,21 @@ def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
         if ridge is not None:
             kw["ridge"] = ridge
         return fit.fit_local(points, values, **kw)
+    if model == "octree":
+        degree = (fc.local_degree if fc.local_degree_high < 0
+                  else (fc.local_degree, fc.local_degree_high))  # per band group
+        kw = dict(base_cells=fc.octree_cells, max_depth=fc.octree_max_depth,
+                  max_cells=fc.octree_max_cells, margin=fc.octree_margin, degree=degree,
+                  basis=fc.basis, occupancy=volume, weights=w,
+                  channel_weights=_fit_channel_weights(cfg, light_sh,
+                                                       int(np.shape(values)[1])),
+                  storage_dtype=fc.storage_dtype)
+        if ridge is not None:
+            kw["ridge"] = ridge
+        try:
+            return oc.fit_octree(points, values, **kw)
+        except ValueError as e:
+            raise ConfigError(f"[fit] model = 'octree': {e}") from None
     if model == "tucker_samples":
         K = int(np.shape(values)[1])
         shape = tk.grid_shape(*box, fc.grid_resolution) + (K,)
@@ -461,7 +477,7 @@ def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
 
 def _field_degree(model: str, cfg: Config) -> int | None:
     return {"global": cfg.fit.degree, "mls": cfg.fit.mls_degree,
-            "local": cfg.fit.local_degree}.get(model)
+            "local": cfg.fit.local_degree, "octree": cfg.fit.local_degree}.get(model)
 
 
 def dense_resolution(cfg: Config, volume) -> tuple[int, int, int]:

@@ -38,6 +38,7 @@ from jaxtyping import Array
 
 from .fields import DenseGrid, Exact, FoldedGrid
 from .fit import MLS, GlobalPoly, LocalPoly, axis_tables, poly_exponents
+from .octree import OctreePoly
 from .phase import effective_light, hg, phase_light
 from .volume import trilinear
 
@@ -168,7 +169,7 @@ def two_pass_by_default(field) -> bool:
     `shfit.fit.MLS` searches all its samples per query (measured 3x slower fused at
     64x64) and `shfit.fit.LocalPoly` blends 8 cells' polynomials (2x slower fused in
     experiments/bench_render.py --quick)."""
-    return isinstance(field, MLS | LocalPoly)
+    return isinstance(field, MLS | LocalPoly | OctreePoly)  # OctreePoly: as LocalPoly
 
 
 def traceable(field, dtype) -> bool:
