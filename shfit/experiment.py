@@ -53,17 +53,17 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from . import fit, lighting, metrics, render
-from . import octree as oc
 from . import refine as rf
 from . import tucker as tk
 from . import weights as wts
 from .cache import Cache, cache_key, format_bytes, to_json
 from .config import FIT_MODELS, Config, ConfigError, config_to_toml
 from .dense import dense_field, dense_grid_sweep, grid_points
-from .fields import STORAGE_DTYPES, DenseGrid, Exact, storage_dtype_for, store
+from .fields import DenseGrid, Exact
 from .images import write_exr, write_png
 from .io import atomic_write, load_volume
-from .multiscatter import SunFittedBounces, bounces_transfer, ms_image
+from .multiscatter import SunFittedBounces, bounces_transfer, ms_fields, ms_image
+from .phase import effective_light, hg, phase_light
 from .plots import gallery
 from .sampling import density_samples, place_samples
 from .scenes import Scene, make_scene
@@ -407,17 +407,13 @@ def _tucker_rank(cfg: Config, shape) -> tuple[int, int, int, int]:
 
 
 def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
-              light_sh=None, grid=None, storage_dtype: str | None = None):
+              light_sh=None, grid=None):
     """Fit the ``[fit]`` model ``model`` (one of `FITTED`) to the transfer ``values``
     ``(n, K)`` at ``points`` ``(n, 3)``; ``volume`` is the local model's occupancy and
     the weights' medium; ``camera`` and ``light_sh`` feed ``[fit] weights`` and
     ``channel_weights``. ``"tucker"`` factorises ``grid`` ``(g_x, g_y, g_z, C)`` (default:
-    the SH grid swept at ``[fit] grid_resolution``) and ignores the samples. The field
-    is stored in ``storage_dtype`` (default ``[fit] storage_dtype``; `shfit.fields`)."""
+    the SH grid swept at ``[fit] grid_resolution``) and ignores the samples."""
     fc = cfg.fit
-    st = fc.storage_dtype if storage_dtype is None else storage_dtype
-    if st not in STORAGE_DTYPES:
-        raise ConfigError(f"[fit] storage_dtype: {st!r}: expected one of {STORAGE_DTYPES}")
     ridge = fc.ridge if fc.ridge > 0 else None
     box = (volume.bbox_min, volume.bbox_max)
     if model == "tucker":
@@ -432,13 +428,13 @@ def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
         return tk.tucker_from_grid(grid, box, rank, weights=w,
                                    channel_weights=_fit_channel_weights(cfg, light_sh,
                                                                         grid.shape[3]),
-                                   storage_dtype=st)
+                                   storage_dtype=fc.storage_dtype)
     w = fit_weights(cfg, volume, points, camera)
     if model == "global":
         return fit.fit_polynomial(points, values, fc.degree, basis=fc.basis, ridge=ridge,
-                                  weights=w, storage_dtype=st)
+                                  weights=w)
     if model == "mls":
-        kw = dict(degree=fc.mls_degree, neighbors=fc.neighbors, weights=w, storage_dtype=st)
+        kw = dict(degree=fc.mls_degree, neighbors=fc.neighbors, weights=w)
         if ridge is not None:
             kw["ridge"] = ridge
         return fit.fit_mls(points, values, **kw)
@@ -446,38 +442,23 @@ def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
         degree = (fc.local_degree if fc.local_degree_high < 0
                   else (fc.local_degree, fc.local_degree_high))  # per band group
         kw = dict(cells=fc.cells, degree=degree, basis=fc.basis, occupancy=volume,
-                  weights=w, storage_dtype=st)
+                  weights=w)
         if ridge is not None:
             kw["ridge"] = ridge
         return fit.fit_local(points, values, **kw)
-    if model == "octree":
-        degree = (fc.local_degree if fc.local_degree_high < 0
-                  else (fc.local_degree, fc.local_degree_high))  # per band group
-        kw = dict(base_cells=fc.octree_cells, max_depth=fc.octree_max_depth,
-                  max_cells=fc.octree_max_cells, margin=fc.octree_margin, degree=degree,
-                  basis=fc.basis, occupancy=volume, weights=w,
-                  channel_weights=_fit_channel_weights(cfg, light_sh,
-                                                       int(np.shape(values)[1])),
-                  storage_dtype=fc.storage_dtype)
-        if ridge is not None:
-            kw["ridge"] = ridge
-        try:
-            return oc.fit_octree(points, values, **kw)
-        except ValueError as e:
-            raise ConfigError(f"[fit] model = 'octree': {e}") from None
     if model == "tucker_samples":
         K = int(np.shape(values)[1])
         shape = tk.grid_shape(*box, fc.grid_resolution) + (K,)
         return tk.tucker_from_samples(points, values, _tucker_rank(cfg, shape),
                                       fc.grid_resolution, box, weights=w,
                                       channel_weights=_fit_channel_weights(cfg, light_sh, K),
-                                      storage_dtype=st)
+                                      storage_dtype=fc.storage_dtype)
     raise ConfigError(f"[fit] model {model!r} is not one of {', '.join(FITTED)}")
 
 
 def _field_degree(model: str, cfg: Config) -> int | None:
     return {"global": cfg.fit.degree, "mls": cfg.fit.mls_degree,
-            "local": cfg.fit.local_degree, "octree": cfg.fit.local_degree}.get(model)
+            "local": cfg.fit.local_degree}.get(model)
 
 
 def dense_resolution(cfg: Config, volume) -> tuple[int, int, int]:
@@ -693,17 +674,6 @@ def _with_ms_grid(setup: RunSetup, field, sun_T):
     return field, sun_T, info
 
 
-def _dense_stored(field, sun_T, storage_dtype: str):
-    """The dense grid and its sun grid in ``[dense] storage_dtype`` (after the bounces
-    2..N are added, which reads them in float32)."""
-    field = field.with_storage(storage_dtype)
-    if isinstance(sun_T, SunGrid):
-        sun_T = SunGrid(store(sun_T.values, storage_dtype_for(storage_dtype,
-                                                              sun_T.values.dtype)),
-                        sun_T.bbox_min, sun_T.bbox_max)
-    return field, sun_T
-
-
 def _samples_with_ms(setup: RunSetup, samples):
     """The samples' transfer plus the methods' `MultipleScattering.folded` bounces at
     them (what a fitted model fits with ``bounces > 1``)."""
@@ -726,6 +696,36 @@ def _separate_ms_image(setup: RunSetup, field=None, sun_field=None):
     return render.render_image(setup.volume, field, setup.light_sh, setup.camera,
                                background=None, sun=setup.sun, sun_field=sun_field,
                                **setup.render_kw)
+
+
+def _viewer_images_with_ms(setup: RunSetup, field, sun_T, ms_field, ms_sun):
+    """A method's `shfit.render.TransferImages` for the viewer when its diffuse bounces
+    are rendered on their own (``phase_g != 0``): the single-scattering field's transfer
+    images plus, per pixel, the channels ``ΔP`` that the page's HG basis turns into the
+    diffuse bounces' isotropic image. With ``E(d)`` the effective-light matrix of the
+    pixel's ray (``E_{ki} = 4π Σ_j G_{kij} g^{l_j} Y_j(d)``, symmetric and positive
+    definite: the HG lobe is positive), ``ΔP = E(d)^{-1} P_ms`` makes ``ΔP · l'(d) =
+    P_ms · l`` for every light; the sun's ``ΔP_sun = P_ms,sun / (4π p(s·d))``. Exact
+    for relighting (the diffuse part stays linear in the light); the page clamps the
+    sum at zero where the run clamped each part."""
+    kw = dict(sun=setup.sun, **setup.render_kw)
+    single = render.transfer_images(setup.volume, field, setup.camera, sun_field=sun_T, **kw)
+    if ms_field is None:  # the dense grid's own
+        ms_field, ms_sun = ms_fields(setup.volume, setup.ms.separate, setup.bands,
+                                     sun=setup.sun)
+    ms_ti = render.transfer_images(setup.volume, ms_field, setup.camera, sun_field=ms_sun,
+                                   **kw)
+    P, Pm = single.transfer, ms_ti.transfer
+    K = setup.bands ** 2
+    dt = P.dtype
+    M = 4 * np.pi * phase_light(jnp.eye(K, dtype=dt), setup.phase_g, setup.bands)
+    E = effective_light(M, single.dirs)  # (H, W, K, K): rows k, light i
+    dP = jnp.linalg.solve(E, Pm[..., :K, None])[..., 0]
+    if setup.sun is not None:
+        s = jnp.asarray(setup.sun.direction, dt)
+        p = hg(single.dirs @ s, setup.phase_g)
+        dP = jnp.concatenate([dP, Pm[..., K:] / (4 * np.pi * p)[..., None]], axis=-1)
+    return dataclasses.replace(single, transfer=P + dP.astype(dt))
 
 
 def _tucker_grid_with_ms(setup: RunSetup, model: str):
@@ -836,18 +836,17 @@ def stage_dense(setup: RunSetup, cache: Cache, keep: dict | None = None
 
     def compute():
         res = dense_resolution(cfg, volume)
-        st = cfg.dense.storage_dtype
         field, pre_s, pre_comp = timed(lambda: dense_field(
-            volume, res, setup.bands, method=cfg.dense.method, storage_dtype=st,
-            **setup.transfer_kw), repeat=False)
+            volume, res, setup.bands, method=cfg.dense.method, **setup.transfer_kw),
+            repeat=False)
         err = setup.field_error(field)
         img_err = setup.field_image_error(field)
         sun_T, sun_s, sun_comp = _sun_field(setup, field)
         field, sun_T, ms = _with_ms_grid(setup, field, sun_T)
-        field, sun_T = _dense_stored(field, sun_T, st)
         separate = setup.ms is not None and setup.ms.separate is not None
-        if keep is not None and not separate:
-            keep["dense"] = (field, sun_T)
+        if keep is not None:
+            keep["dense"] = (field, sun_T) if not separate else _viewer_images_with_ms(
+                setup, field, sun_T, None, None)
 
         def draw():
             img = setup.render(field, sun_T)
@@ -863,8 +862,7 @@ def stage_dense(setup: RunSetup, cache: Cache, keep: dict | None = None
                     compile_s=comp_s + pre_comp + sun_comp, field_rel_rms=err,
                     field_image_rms=img_err,
                     precompute_compile_s=pre_comp, resolution=list(res),
-                    method=cfg.dense.method, storage_dtype=field.storage_dtype,
-                    **_sun_info(sun_T, sun_s)), np.asarray(img)
+                    method=cfg.dense.method, **_sun_info(sun_T, sun_s)), np.asarray(img)
 
     return _cached(cache, setup, "dense",
                    {"sh": None, "visibility": None, "dense": None, "probes": None}, compute)
@@ -947,7 +945,8 @@ def _max_cond(cond) -> float | None:
 def _tucker_info(field) -> dict:
     if not isinstance(field, tk.TuckerField):
         return {}
-    return dict(rank=list(field.rank), grid_resolution=list(field.grid_shape))
+    return dict(rank=list(field.rank), grid_resolution=list(field.grid_shape),
+                storage_dtype=field.storage_dtype)
 
 
 def stage_fit(setup: RunSetup, model: str, samples: Samples, keep: dict | None = None
@@ -967,8 +966,9 @@ def stage_fit(setup: RunSetup, model: str, samples: Samples, keep: dict | None =
     # g != 0: the diffuse bounces, fitted on their own by the same model (isotropic)
     (ms_field, ms_sun), ms_fit_s, ms_comp = timed(
         lambda: _fit_separate_ms(setup, model, samples), repeat=False)
-    if keep is not None and ms_field is None:
-        keep[model] = (field, sun_T)
+    if keep is not None:
+        keep[model] = (field, sun_T) if ms_field is None else _viewer_images_with_ms(
+            setup, field, sun_T, ms_field, ms_sun)
 
     def draw():
         img = setup.render(field, sun_T)
@@ -996,7 +996,7 @@ def stage_fit(setup: RunSetup, model: str, samples: Samples, keep: dict | None =
         sampling_s=samples.seconds if sampled else 0.0, fit_s=fit_s,
         **(samples.refine_info if sampled else {}),
         weights=cfg.fit.weights, channel_weights=cfg.fit.channel_weights,
-        storage_dtype=field.storage_dtype, **_tucker_info(field))
+        **_tucker_info(field))
     return info, np.asarray(img)
 
 

@@ -349,8 +349,10 @@ def run_transfer_images(setup, kept: dict) -> dict:
         setup: the run's `shfit.experiment.RunSetup` (volume, camera, direct sun, march
             keywords).
         kept: ``{name: (field, sun_field)}`` of the SH methods as the run rendered them
-            (``sun_field`` the direct sun's transmittance, or None), and
-            ``{"reference": TransferImages}`` (RGB, fixed light).
+            (``sun_field`` the direct sun's transmittance, or None), or ``{name:
+            TransferImages}`` already rendered (a method whose bounces the run renders on
+            their own, `shfit.experiment`), and ``{"reference": TransferImages}`` (RGB,
+            fixed light).
 
     Returns:
         ``{name: TransferImages}`` (one `shfit.render.transfer_images` pass per SH
@@ -359,7 +361,7 @@ def run_transfer_images(setup, kept: dict) -> dict:
 
     out = {}
     for name, item in kept.items():
-        if name == REFERENCE:
+        if name == REFERENCE or isinstance(item, TransferImages):  # rendered by the run
             out[name] = item
             continue
         field, sun_field = item
