@@ -53,13 +53,14 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from . import fit, lighting, metrics, render
+from . import octree as oc
 from . import refine as rf
 from . import tucker as tk
 from . import weights as wts
 from .cache import Cache, cache_key, format_bytes, to_json
 from .config import FIT_MODELS, Config, ConfigError, config_to_toml
 from .dense import dense_field, dense_grid_sweep, grid_points
-from .fields import DenseGrid, Exact
+from .fields import STORAGE_DTYPES, DenseGrid, Exact, storage_dtype_for, store
 from .images import write_exr, write_png
 from .io import atomic_write, load_volume
 from .multiscatter import SunFittedBounces, bounces_transfer, ms_fields, ms_image
@@ -407,13 +408,17 @@ def _tucker_rank(cfg: Config, shape) -> tuple[int, int, int, int]:
 
 
 def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
-              light_sh=None, grid=None):
+              light_sh=None, grid=None, storage_dtype: str | None = None):
     """Fit the ``[fit]`` model ``model`` (one of `FITTED`) to the transfer ``values``
     ``(n, K)`` at ``points`` ``(n, 3)``; ``volume`` is the local model's occupancy and
     the weights' medium; ``camera`` and ``light_sh`` feed ``[fit] weights`` and
     ``channel_weights``. ``"tucker"`` factorises ``grid`` ``(g_x, g_y, g_z, C)`` (default:
-    the SH grid swept at ``[fit] grid_resolution``) and ignores the samples."""
+    the SH grid swept at ``[fit] grid_resolution``) and ignores the samples. The field
+    is stored in ``storage_dtype`` (default ``[fit] storage_dtype``; `shfit.fields`)."""
     fc = cfg.fit
+    st = fc.storage_dtype if storage_dtype is None else storage_dtype
+    if st not in STORAGE_DTYPES:
+        raise ConfigError(f"[fit] storage_dtype: {st!r}: expected one of {STORAGE_DTYPES}")
     ridge = fc.ridge if fc.ridge > 0 else None
     box = (volume.bbox_min, volume.bbox_max)
     if model == "tucker":
@@ -428,13 +433,13 @@ def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
         return tk.tucker_from_grid(grid, box, rank, weights=w,
                                    channel_weights=_fit_channel_weights(cfg, light_sh,
                                                                         grid.shape[3]),
-                                   storage_dtype=fc.storage_dtype)
+                                   storage_dtype=st)
     w = fit_weights(cfg, volume, points, camera)
     if model == "global":
         return fit.fit_polynomial(points, values, fc.degree, basis=fc.basis, ridge=ridge,
-                                  weights=w)
+                                  weights=w, storage_dtype=st)
     if model == "mls":
-        kw = dict(degree=fc.mls_degree, neighbors=fc.neighbors, weights=w)
+        kw = dict(degree=fc.mls_degree, neighbors=fc.neighbors, weights=w, storage_dtype=st)
         if ridge is not None:
             kw["ridge"] = ridge
         return fit.fit_mls(points, values, **kw)
@@ -442,23 +447,38 @@ def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
         degree = (fc.local_degree if fc.local_degree_high < 0
                   else (fc.local_degree, fc.local_degree_high))  # per band group
         kw = dict(cells=fc.cells, degree=degree, basis=fc.basis, occupancy=volume,
-                  weights=w)
+                  weights=w, storage_dtype=st)
         if ridge is not None:
             kw["ridge"] = ridge
         return fit.fit_local(points, values, **kw)
+    if model == "octree":
+        degree = (fc.local_degree if fc.local_degree_high < 0
+                  else (fc.local_degree, fc.local_degree_high))  # per band group
+        kw = dict(base_cells=fc.octree_cells, max_depth=fc.octree_max_depth,
+                  max_cells=fc.octree_max_cells, margin=fc.octree_margin, degree=degree,
+                  basis=fc.basis, occupancy=volume, weights=w,
+                  channel_weights=_fit_channel_weights(cfg, light_sh,
+                                                       int(np.shape(values)[1])),
+                  storage_dtype=fc.storage_dtype)
+        if ridge is not None:
+            kw["ridge"] = ridge
+        try:
+            return oc.fit_octree(points, values, **kw)
+        except ValueError as e:
+            raise ConfigError(f"[fit] model = 'octree': {e}") from None
     if model == "tucker_samples":
         K = int(np.shape(values)[1])
         shape = tk.grid_shape(*box, fc.grid_resolution) + (K,)
         return tk.tucker_from_samples(points, values, _tucker_rank(cfg, shape),
                                       fc.grid_resolution, box, weights=w,
                                       channel_weights=_fit_channel_weights(cfg, light_sh, K),
-                                      storage_dtype=fc.storage_dtype)
+                                      storage_dtype=st)
     raise ConfigError(f"[fit] model {model!r} is not one of {', '.join(FITTED)}")
 
 
 def _field_degree(model: str, cfg: Config) -> int | None:
     return {"global": cfg.fit.degree, "mls": cfg.fit.mls_degree,
-            "local": cfg.fit.local_degree}.get(model)
+            "local": cfg.fit.local_degree, "octree": cfg.fit.local_degree}.get(model)
 
 
 def dense_resolution(cfg: Config, volume) -> tuple[int, int, int]:
@@ -674,6 +694,17 @@ def _with_ms_grid(setup: RunSetup, field, sun_T):
     return field, sun_T, info
 
 
+def _dense_stored(field, sun_T, storage_dtype: str):
+    """The dense grid and its sun grid in ``[dense] storage_dtype`` (after the bounces
+    2..N are added, which reads them in float32)."""
+    field = field.with_storage(storage_dtype)
+    if isinstance(sun_T, SunGrid):
+        sun_T = SunGrid(store(sun_T.values, storage_dtype_for(storage_dtype,
+                                                              sun_T.values.dtype)),
+                        sun_T.bbox_min, sun_T.bbox_max)
+    return field, sun_T
+
+
 def _samples_with_ms(setup: RunSetup, samples):
     """The samples' transfer plus the methods' `MultipleScattering.folded` bounces at
     them (what a fitted model fits with ``bounces > 1``)."""
@@ -836,13 +867,15 @@ def stage_dense(setup: RunSetup, cache: Cache, keep: dict | None = None
 
     def compute():
         res = dense_resolution(cfg, volume)
+        st = cfg.dense.storage_dtype
         field, pre_s, pre_comp = timed(lambda: dense_field(
-            volume, res, setup.bands, method=cfg.dense.method, **setup.transfer_kw),
-            repeat=False)
+            volume, res, setup.bands, method=cfg.dense.method, storage_dtype=st,
+            **setup.transfer_kw), repeat=False)
         err = setup.field_error(field)
         img_err = setup.field_image_error(field)
         sun_T, sun_s, sun_comp = _sun_field(setup, field)
         field, sun_T, ms = _with_ms_grid(setup, field, sun_T)
+        field, sun_T = _dense_stored(field, sun_T, st)
         separate = setup.ms is not None and setup.ms.separate is not None
         if keep is not None:
             keep["dense"] = (field, sun_T) if not separate else _viewer_images_with_ms(
@@ -862,7 +895,8 @@ def stage_dense(setup: RunSetup, cache: Cache, keep: dict | None = None
                     compile_s=comp_s + pre_comp + sun_comp, field_rel_rms=err,
                     field_image_rms=img_err,
                     precompute_compile_s=pre_comp, resolution=list(res),
-                    method=cfg.dense.method, **_sun_info(sun_T, sun_s)), np.asarray(img)
+                    method=cfg.dense.method, storage_dtype=field.storage_dtype,
+                    **_sun_info(sun_T, sun_s)), np.asarray(img)
 
     return _cached(cache, setup, "dense",
                    {"sh": None, "visibility": None, "dense": None, "probes": None}, compute)
@@ -945,8 +979,7 @@ def _max_cond(cond) -> float | None:
 def _tucker_info(field) -> dict:
     if not isinstance(field, tk.TuckerField):
         return {}
-    return dict(rank=list(field.rank), grid_resolution=list(field.grid_shape),
-                storage_dtype=field.storage_dtype)
+    return dict(rank=list(field.rank), grid_resolution=list(field.grid_shape))
 
 
 def stage_fit(setup: RunSetup, model: str, samples: Samples, keep: dict | None = None
@@ -996,7 +1029,7 @@ def stage_fit(setup: RunSetup, model: str, samples: Samples, keep: dict | None =
         sampling_s=samples.seconds if sampled else 0.0, fit_s=fit_s,
         **(samples.refine_info if sampled else {}),
         weights=cfg.fit.weights, channel_weights=cfg.fit.channel_weights,
-        **_tucker_info(field))
+        storage_dtype=field.storage_dtype, **_tucker_info(field))
     return info, np.asarray(img)
 
 
