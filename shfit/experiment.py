@@ -459,7 +459,7 @@ def fit_model(model: str, cfg: Config, points, values, volume, *, camera=None,
                   basis=fc.basis, occupancy=volume, weights=w,
                   channel_weights=_fit_channel_weights(cfg, light_sh,
                                                        int(np.shape(values)[1])),
-                  storage_dtype=fc.storage_dtype)
+                  storage_dtype=st)
         if ridge is not None:
             kw["ridge"] = ridge
         try:

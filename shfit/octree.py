@@ -83,6 +83,7 @@ import dataclasses
 import functools
 import math
 import warnings
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -90,11 +91,13 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from .fields import TransferField
+from .fields import TransferField, check_storage_dtype, compute_dtype, float16_rounding, read
 from .fit import (
     LOCAL_RIDGE,
     GlobalPoly,
     IllConditionedFitWarning,
+    basis_amplification,
+    basis_sup,
     cond_limit,
     factor_batched,
     fit_polynomial,
@@ -117,7 +120,6 @@ __all__ = [
     "ERR_FLOOR",
     "BATCH_SLOTS",
     "MAX_DEPTH",
-    "STORAGE_DTYPES",
 ]
 
 #: Root cells on the long axis of the box (the coarse lattice the octree refines).
@@ -149,7 +151,6 @@ LEVERAGE_MAX = 0.95
 BATCH_SLOTS = 1 << 16
 #: Points per evaluation chunk (static).
 DEFAULT_CHUNK = 4096
-STORAGE_DTYPES = ("float32", "float16")
 #: Rounds of refinement at most (each round at least one split or it stops).
 _MAX_ROUNDS = 64
 
@@ -340,6 +341,8 @@ class OctreePoly(TransferField):
             bump at any point, at most (static).
     """
 
+    _stored: ClassVar[tuple[str, ...]] = ("coeffs", "coeffs_hi", "background")
+
     coeffs: Float[Array, "L m R"]
     root: Int[Array, "gx gy gz"]
     children: Int[Array, "N 8"]
@@ -402,37 +405,42 @@ class OctreePoly(TransferField):
             ids = jnp.take_along_axis(ids, k, 1)
             u = jnp.take_along_axis(u, k[..., None], 1)
         P = poly_basis(u, self.degree, self.basis)  # (Q, Kc, m): graded, nested degrees
-        c1 = self.coeffs.astype(dt)
-        local = jnp.einsum("qcm,qcmr->qcr", P[..., : c1.shape[1]], c1[ids])
+        m1 = self.coeffs.shape[1]  # cast on read, after the gather (shfit.fields)
+        local = jnp.einsum("qcm,qcmr->qcr", P[..., :m1], read(self.coeffs[ids], dt))
         if self.coeffs_hi is not None:
-            c2 = self.coeffs_hi.astype(dt)
-            local = jnp.concatenate(
-                [local, jnp.einsum("qcm,qcmr->qcr", P[..., : c2.shape[1]], c2[ids])], -1)
+            m2 = self.coeffs_hi.shape[1]
+            local = jnp.concatenate([local, jnp.einsum(
+                "qcm,qcmr->qcr", P[..., :m2], read(self.coeffs_hi[ids], dt))], -1)
         wsum = jnp.sum(w, -1)
         blended = jnp.einsum("qc,qcr->qr", w, local) / jnp.where(wsum > 0, wsum, 1.0)[:, None]
         bgp = self.background
-        bg = poly_basis((x - bgp.centre) / bgp.half, bgp.degree, bgp.basis) @ bgp.coeffs
-        return jnp.where((wsum > 0)[:, None], blended, bg.astype(dt))
+        bg = (poly_basis((x - bgp.centre.astype(dt)) / bgp.half.astype(dt), bgp.degree,
+                         bgp.basis) @ read(bgp.coeffs, dt))
+        return jnp.where((wsum > 0)[:, None], blended, bg)
 
     def _eval(self, points):
         out = _map_chunks(self._eval_chunk, points, self.chunk)
         return out.reshape((points.shape[0],) + self.value_shape)
 
+    @property
+    def _compute_dtype(self):
+        return compute_dtype(self.coeffs.dtype)
+
     def eval(self, points: Float[ArrayLike, "n 3"]) -> Float[Array, "n ..."]:
         """Field at ``points`` ``(n, 3)``: ``(n, K)`` (or ``(n, K, C)``), in the
-        background's dtype (float32 unless fitted in float64). Jitted."""
-        return _eval_jit(self, jnp.asarray(points, self.background.coeffs.dtype))
+        compute dtype (float32, or float64 when stored in float64). Jitted."""
+        return _eval_jit(self, jnp.asarray(points, self._compute_dtype))
 
     def support_count(self, points: Float[ArrayLike, "n 3"]) -> Int[Array, " n"]:
         """Leaves whose bump is positive at each point (all ``8 (depth + 1)``
         candidates counted; `fit_octree` takes ``max_candidates`` from this). Jitted."""
-        return _count_jit(self, jnp.asarray(points, self.background.coeffs.dtype))
+        return _count_jit(self, jnp.asarray(points, self._compute_dtype))
 
     def blend_weights(self, points: Float[ArrayLike, "n 3"]
                       ) -> tuple[Float[Array, "n c"], Int[Array, "n c"]]:
         """The normalised blending weights ``(n, max_candidates)`` (summing to one where
         any leaf reaches, zero elsewhere) and their leaf ids: the partition of unity."""
-        return _weights_jit(self, jnp.asarray(points, self.background.coeffs.dtype))
+        return _weights_jit(self, jnp.asarray(points, self._compute_dtype))
 
     # -- properties
     @property
@@ -457,8 +465,22 @@ class OctreePoly(TransferField):
         return int(round(math.sqrt(self.value_shape[0])))
 
     @property
-    def storage_dtype(self) -> str:
-        return jnp.dtype(self.coeffs.dtype).name
+    def float16_amplification(self) -> float:
+        """`shfit.fit.basis_amplification` of the leaves' degree (the blend is convex
+        and each leaf is read at ``|u| <= 1``), at least the background's."""
+        return max(basis_amplification(self.degree, self.basis),
+                   self.background.float16_amplification)
+
+    def float16_error_bound(self) -> float:
+        """The largest per-leaf bound ``max_r Σ_j sup|φ_j| δ(c_jr)`` (the blend is
+        convex) or the background's (`shfit.fields`)."""
+        sup = basis_sup(self.degree, self.basis)
+        b = [self.background.float16_error_bound()]
+        for c in (self.coeffs, self.coeffs_hi):
+            if c is not None and c.size:
+                d = float16_rounding(c)
+                b.append(float(np.max(np.einsum("m,lmr->lr", sup[: d.shape[1]], d))))
+        return max(b)
 
     @property
     def name(self) -> str:
@@ -468,13 +490,14 @@ class OctreePoly(TransferField):
 
     def fold_light(self, light_sh: Float[ArrayLike, "K 3"]) -> OctreePoly | None:
         """The blend of ``t @ light_sh`` (every leaf's and the background's coefficients
-        folded, both band blocks into one of the larger degree, in the storage dtype),
-        or None unless the values are plain SH vectors ``(K,)``."""
+        folded, both band blocks into one of the larger degree; read from storage and
+        returned in the compute dtype, `shfit.fields`), or None unless the values are
+        plain SH vectors ``(K,)``."""
         light_sh = jnp.asarray(light_sh)
         if self.value_shape != (light_sh.shape[0],):
             return None
-        dt = self.background.coeffs.dtype
-        fold = lambda a, l: jnp.einsum("...k,kc->...c", a.astype(dt), l.astype(dt))  # noqa: E731
+        dt = self._compute_dtype
+        fold = lambda a, l: jnp.einsum("...k,kc->...c", read(a, dt), l.astype(dt))  # noqa: E731
         bg = dataclasses.replace(self.background, coeffs=fold(self.background.coeffs, light_sh),
                                  value_shape=(3,))
         r1 = self.coeffs.shape[-1]
@@ -484,8 +507,8 @@ class OctreePoly(TransferField):
             hi = fold(self.coeffs_hi, light_sh[r1:])
             pad = lambda a: jnp.pad(a, ((0, 0), (0, m - a.shape[1]), (0, 0)))  # noqa: E731
             c = pad(c) + pad(hi)
-        return dataclasses.replace(self, coeffs=c.astype(self.coeffs.dtype), background=bg,
-                                   value_shape=(3,), coeffs_hi=None, degrees=None)
+        return dataclasses.replace(self, coeffs=c, background=bg, value_shape=(3,),
+                                   coeffs_hi=None, degrees=None)
 
 
 def _map_chunks(fn, points, chunk):
@@ -605,8 +628,10 @@ def fit_octree(points: ArrayLike, values: ArrayLike, *,
             drives the splits (``[fit] channel_weights``; default 1).
         basis: ``"legendre"`` (default) or ``"monomial"``; ridge: relative ridge of each
             leaf's equilibrated Gram.
-        storage_dtype: ``"float32"`` or ``"float16"`` (the coefficients as stored;
-            evaluated in the samples' dtype).
+        storage_dtype: ``"float32"`` (a float64 fit stays float64) or ``"float16"``:
+            every leaf's and the background's coefficients as stored, evaluated in
+            float32 (`shfit.fields`' one mechanism; geometry and the tree stay
+            float32 / int32).
         chunk: points per evaluation chunk (static).
 
     Raises:
@@ -624,9 +649,7 @@ def fit_octree(points: ArrayLike, values: ArrayLike, *,
         raise ValueError(f"{fn}: basis={basis!r}: expected 'legendre' or 'monomial'")
     if not (np.isfinite(ridge) and ridge >= 0):
         raise ValueError(f"{fn}: ridge={ridge!r}: expected a finite value >= 0")
-    if storage_dtype not in STORAGE_DTYPES:
-        raise ValueError(f"{fn}: storage_dtype={storage_dtype!r}: expected one of"
-                         f" {STORAGE_DTYPES}")
+    check_storage_dtype(storage_dtype, f"{fn}: storage_dtype")
     if occupancy is not None and not isinstance(occupancy, Volume):
         raise ValueError(f"{fn}: occupancy must be a shfit.Volume; got {type(occupancy)}")
     points, values, w, value_shape = _check_values(fn, points, values, weights)
@@ -767,7 +790,7 @@ def fit_octree(points: ArrayLike, values: ArrayLike, *,
         leaves = [lf for i, lf in enumerate(leaves) if i not in drop]
 
     field = _assemble(leaves, dims0, lo, h0, dt, value_shape, dmax, degrees, basis, chunk,
-                      storage_dtype, points, values, w, ridge)
+                      points, values, w, ridge)
     # exact largest number of positive bumps: at every finest-half-lattice cell centre
     D = field.depth
     res = dims0 * 2 ** (D + 1)
@@ -781,7 +804,7 @@ def fit_octree(points: ArrayLike, values: ArrayLike, *,
         warnings.warn(IllConditionedFitWarning(
             f"{fn}: {bad} of {field.n_cells} leaves are above the condition limit"
             f" {limit:.0e}", cond=field.cond), stacklevel=2)
-    return field
+    return field.with_storage(storage_dtype)
 
 
 def _pad_block(c, m):
@@ -791,7 +814,7 @@ def _pad_block(c, m):
 
 
 def _assemble(leaves, dims0, lo, h0, dt, value_shape, dmax, degrees, basis, chunk,
-              storage_dtype, points, values, w, ridge) -> OctreePoly:
+              points, values, w, ridge) -> OctreePoly:
     """The `OctreePoly` of the leaf list: the root grid and the child table."""
     root = np.full(tuple(dims0), -1, np.int32)
     nodes = {}  # (level, g) -> internal node id
@@ -820,8 +843,7 @@ def _assemble(leaves, dims0, lo, h0, dt, value_shape, dmax, degrees, basis, chun
             parent = node_of(lev - 1, tuple(a >> 1 for a in g))
             table[parent][(g[0] & 1) * 4 + (g[1] & 1) * 2 + (g[2] & 1)] = -2 - j
     table.append(np.full(8, -1, np.int32))  # spare row (no internal node: still indexable)
-    sdt = jnp.float16 if storage_dtype == "float16" else dt
-    blocks = [jnp.asarray(np.stack([lf["coeffs"][b] for lf in leaves]), sdt)
+    blocks = [jnp.asarray(np.stack([lf["coeffs"][b] for lf in leaves]), dt)
               for b in range(len(leaves[0]["coeffs"]))]
     n = points.shape[0]
     with warnings.catch_warnings():

@@ -177,3 +177,14 @@ def test_bad_config_exits_2(tmp_path, capsys, override, key):
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
     assert key in lines[0], lines[0]
+
+
+def test_float16_storage_within_its_bound(tree):
+    half = tree.with_storage("float16")
+    assert half.coeffs.dtype == jnp.float16 and half.storage_dtype == "float16"
+    assert tree.storage_bytes - half.storage_bytes == tree.coeffs.size * 2 \
+        + tree.background.coeffs.size * 2
+    p = _inside(500)
+    out = half.eval(p)
+    assert out.dtype == jnp.float32
+    assert float(jnp.max(jnp.abs(out - tree.eval(p)))) <= half.float16_error_bound() + 1e-6
