@@ -67,7 +67,21 @@ agreement). A bounce of the 24^3 Gaussian blob with 16 SH + 1 sun channels over 
 directions takes 0.2-0.5 s after a 12 s compile; 32^3 x 17 channels x 256 directions
 3.9 s. At albedo 0.99 under the sky and a direct sun, the image of N bounces differs
 from that of 8 by 20% (N = 1, single scattering), 11%, 6.7%, 4.0%, 2.4%, 1.3%, 0.5%
-(N = 7) of the mean radiance over the blob (mean absolute difference).
+(N = 7) of the mean radiance over the blob (mean absolute difference). With ``g > 0``
+a run pays two dense sweeps (``t`` and ``t*``) before the bounces and one more render
+pass (the diffuse part's isotropic one).
+
+Against Mitsuba 3 ``volpath`` (``max_depth = N + 1``, 16 seeds x 256 spp, its noise
+below 0.1% of the image; 16^3 volumes on a 16^3 grid of 64 directions, 16^2 pixels,
+albedo 0.99, sky and direct sun; the summed difference over the covered pixels, as a
+fraction of our bounces' light and of the image). Isotropic, N = 8 (the grid's own
+error): Gaussian blob -1.6% (-0.3% of the image), sphere_cloud -4.8% (-1.6%), Disney
+cloud -6.7% (-2.1%). HG g = 0.6 by the similarity relation, N = 8: -14.1% (-2.3%),
++5.4% (+2.3%), +0.4% (-0.07%); N = 2: +35% (+5.0%), +51% (+18%), +51% (+16%). At
+small N the approximation is too bright because N counts the reduced medium's
+isotropic events (the forward part and the reduced legs carry paths of more true
+events than ``max_depth`` allows); by N = 8 that is gone and what remains is the
+similarity relation's own error.
 """
 
 from __future__ import annotations

@@ -15,7 +15,11 @@ Conventions, each pinned by one test (see shfit/mitsuba.py's docstring):
   (``directional`` with ``direction = -sun_dir``): `test_hg_agreement`,
   `test_sun_agreement`, the same invariant as `test_agreement`;
 - multiple scattering, ``max_depth = N + 1`` against our single scattering plus the
-  dense grid's bounces 2..N: `test_multiple_scattering_agreement` (N = 2, 8).
+  dense grid's bounces 2..N: `test_multiple_scattering_agreement` (N = 2, 8; isotropic),
+  `test_multiple_scattering_hg_agreement` (N = 2, 8; HG g = 0.6 by the similarity
+  relation) and `test_multiple_scattering_cloud_agreement` (N = 8 on the procedural
+  and the Disney cloud, g = 0 and 0.6), the last two at 16^3 with stated, measured
+  allowances for the bounces (`BOUNCE_GRID_ALLOWANCE`, `SIMILARITY_ALLOWANCE`).
 
 **The agreement invariant** (`test_agreement`). Mitsuba renders ``SEEDS`` independent
 images of ``SPP`` samples each; per pixel and channel we take their mean ``m`` and
@@ -50,6 +54,7 @@ under pytest's ``tmp_path`` and prints the folder.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -267,12 +272,18 @@ def test_bad_input():
 # Agreement
 
 
-def _wdas():
+@functools.cache
+def _wdas_file():
+    """The Disney cloud (sixteenth resolution), z-up in the normalised box, read once per
+    process (several tests resample it); skips when ``../shared/data`` lacks it."""
     path = shared_file("wdas_cloud_sixteenth.vdb")
     from shfit.io import load_volume
 
-    vol = normalized_box(y_up_to_z_up(load_volume(path)))
-    return resampled(vol, 48).replace(sigma_scale=16.0, albedo=0.95)
+    return normalized_box(y_up_to_z_up(load_volume(path)))
+
+
+def _wdas():
+    return resampled(_wdas_file(), 48).replace(sigma_scale=16.0, albedo=0.95)
 
 
 SCENES = {
@@ -306,22 +317,30 @@ def _dump(tmp_path, name, ours, mean):
     return out
 
 
-def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, **light):
+def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.0, 0.0),
+           **light):
     """The agreement invariant (module docstring) of our reference against Mitsuba's
-    seeds on one scene; ``light`` (``phase_g``, ``sun``) goes to both renderers;
-    ``extra(camera)`` adds to our image (the bounces 2..N of multiple scattering), and
-    Mitsuba renders with ``max_depth``."""
-    s = SUPERSAMPLE
-    fine_cam = Camera(cam.origin, cam.target, fov=cam.fov, width=SIZE * s, height=SIZE * s)
+    seeds on one scene (any square camera); ``light`` (``phase_g``, ``sun``) goes to both
+    renderers; ``extra(camera)`` adds to our image (the bounces 2..N of multiple
+    scattering), and Mitsuba renders with ``max_depth``. ``allowance``: ``(per pixel,
+    global)`` stated errors of the bounces as fractions of their light, added to the
+    per-pixel budget ``b`` and to the global budget (`BOUNCE_GRID_ALLOWANCE`,
+    `SIMILARITY_ALLOWANCE`)."""
+    s, size = SUPERSAMPLE, cam.width
+    fine_cam = Camera(cam.origin, cam.target, fov=cam.fov, width=size * s, height=size * s)
     fine = np.asarray(render_reference(vol, env, fine_cam, directions=DIRECTIONS, **light),
                       np.float64)
+    bounce_light = np.zeros((size, size, 3))
     if extra is not None:
-        fine = fine + np.asarray(extra(fine_cam), np.float64)
-    ours = fine.reshape(SIZE, s, SIZE, s, 3).mean(axis=(1, 3))
+        more = np.asarray(extra(fine_cam), np.float64)
+        fine = fine + more
+        bounce_light = more.reshape(size, s, size, s, 3).mean(axis=(1, 3))
+    ours = fine.reshape(size, s, size, s, 3).mean(axis=(1, 3))
     samples = sm.render_mitsuba_seeds(vol, env, cam, spp=SPP, seeds=range(SEEDS),
                                       variant=VARIANT, max_depth=max_depth, **light)
     foot_abs, foot = _footprint_residual(fine, s)
-    budget = REF_REL_BIAS * np.abs(ours) + FOOTPRINT_FACTOR * foot_abs
+    budget = (REF_REL_BIAS * np.abs(ours) + FOOTPRINT_FACTOR * foot_abs
+              + allowance[0] * np.abs(bounce_light))
     a = sm.agreement(ours, samples, bias=budget, z_pass=Z_PASS,
                      min_pass_fraction=MIN_PASS_FRACTION, z_max=math.inf)
     diff = ours - a["mean"]
@@ -332,13 +351,17 @@ def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, **light):
     g_diff = float(np.sum(diff[covered]))
     g_se = float(np.sqrt(np.sum(a["se"][covered] ** 2)))
     g_budget = float(GLOBAL_REL_BIAS * np.sum(ours[covered])
-                     + FOOTPRINT_FACTOR * abs(np.sum(foot[covered])))
+                     + FOOTPRINT_FACTOR * abs(np.sum(foot[covered]))
+                     + allowance[1] * np.sum(np.abs(bounce_light[covered])))
     ok_global = abs(g_diff) <= Z_GLOBAL * g_se + g_budget
     summary = {k: v for k, v in a.items() if np.ndim(v) == 0}
     summary.update(gross=int(gross.sum()), global_diff=g_diff, global_se=g_se,
                    global_budget=g_budget, covered=int(covered.sum()),
                    mean_abs_diff_over_mean=float(np.mean(np.abs(diff[covered]))
-                                                 / np.mean(ours[covered])))
+                                                 / np.mean(ours[covered])),
+                   global_rel=g_diff / float(np.sum(ours[covered])),
+                   global_rel_of_bounces=g_diff / max(float(np.sum(bounce_light[covered])),
+                                                      1e-30))
     print(f"\n[test_mitsuba] {name}: {summary}")
     if not (a["passed"] and not gross.any() and ok_global):
         _dump(tmp_path, name, ours, a["mean"])
@@ -446,3 +469,101 @@ def test_multiple_scattering_agreement(bounces, tmp_path):
 
     _agree(f"ms_{bounces}", vol, env, _camera(), tmp_path, extra=extra,
            max_depth=bounces + 1, sun=sun)
+
+
+# --------------------------------------------------------------------------------------
+# Multiple scattering with the HG phase (the similarity relation) and on clouds
+
+#: The small multiple-scattering tests: volumes and the bounce grid at 16^3, 16^2 images
+#: (every such test compiles the same kernels), the bounce operator's sphere rule.
+MS_SMALL = 16
+MS_SMALL_DIRECTIONS = 64
+
+#: Allowances of the bounces as ``(per pixel, global)`` fractions of our bounces' light
+#: (`_agree`), measured once against long Mitsuba runs (16 seeds x 256 spp: its noise
+#: 0.04-0.09% of the summed image, 16x below these tests') on the 16^3 scenes of these
+#: tests (albedo 0.99, the sky and the direct sun, 64-direction bounce grid at the
+#: volume's own 16^3): *global* the summed difference over the covered pixels, *per
+#: pixel* the 97th percentile of what a pixel needs beyond 3 standard errors and
+#: `REF_REL_BIAS` (its bounce light floored at 5% of the mean). Each allowance is the
+#: largest figure over the scenes its tests run on, plus 25%.
+#:
+#: The bounce grid's own error (g = 0, N = 8: the sweep's diffusion on a 16^3 grid):
+#: global -1.6% (blob), -4.8% (sphere_cloud), -6.7% (wdas_cloud); per pixel 0.099,
+#: 0.118, 0.043.
+BOUNCE_GRID_ALLOWANCE = (0.15, 0.084)
+#: The similarity relation (`shfit.multiscatter`: HG bounces 2..N in the reduced medium,
+#: the forward part shaded with HG), g = 0.6, grid error included. N = 8: global -14.1%
+#: (blob), +5.4% (sphere_cloud), +0.4% (wdas_cloud); per pixel 0.142, 0.303, 0.125.
+#: N = 2 (the blob only): +34.6%, per pixel 0.463; N counts the reduced medium's
+#: isotropic events, so at N = 2 our bounces hold paths of more true events than
+#: Mitsuba's ``max_depth = 3`` (on sphere_cloud and wdas_cloud +51% at N = 2, measured,
+#: not tested). Sensitivity: leaving the bounces out is -65% (N = 2, blob) and -95% to
+#: -114% (N = 8) of our bounce light in the global check.
+SIMILARITY_ALLOWANCE = {2: (0.58, 0.44), 8: (0.38, 0.18)}
+
+
+def _ms_extra(vol, env, sun, bounces, g):
+    """Our bounces 2..N (`shfit.multiscatter.bounces_transfer` on the volume's own grid)
+    as `_agree`'s ``extra``: the diffuse part shaded isotropically, the forward part
+    (g > 0) with HG."""
+    import jax.numpy as jnp
+
+    from shfit.lighting import project_sh
+    from shfit.multiscatter import bounces_transfer, ms_image
+
+    b = bounces_transfer(vol, vol.shape, 4, bounces, phase_g=g, sun_dir=sun.direction,
+                         directions=MS_SMALL_DIRECTIONS)
+    l = jnp.asarray(project_sh(env, 4))
+
+    def extra(camera):
+        img = ms_image(vol, b.diffuse, l, camera, sun=sun)
+        if b.forward is not None:
+            img = img + ms_image(vol, b.forward, l, camera, sun=sun, phase_g=g)
+        return img
+
+    return extra
+
+
+def _wdas_small(n=MS_SMALL):
+    """The Disney cloud (sixteenth resolution) downsampled to ``n`` voxels, albedo 0.99;
+    skips when ``../shared/data`` does not hold it."""
+    return resampled(_wdas_file(), n).replace(sigma_scale=16.0, albedo=0.99)
+
+
+MS_SCENES = {
+    "gaussian_blob": lambda: gaussian_blob(MS_SMALL, sigma_scale=8.0, albedo=0.99).volume,
+    "sphere_cloud": lambda: make_scene("sphere_cloud", MS_SMALL, albedo=0.99).volume,
+    "wdas_cloud": _wdas_small,
+}
+
+
+def _ms_agree(scene, g, bounces, tmp_path):
+    from shfit.sun import Sun
+
+    vol = MS_SCENES[scene]()
+    env, sun = _sky(sun=False), Sun(SUN_DIR, SUN_IRRADIANCE)
+    allowance = SIMILARITY_ALLOWANCE[bounces] if g > 0 else BOUNCE_GRID_ALLOWANCE
+    return _agree(f"ms_{scene}_{g}_{bounces}", vol, env, _camera(MS_SMALL), tmp_path,
+                  extra=_ms_extra(vol, env, sun, bounces, g), max_depth=bounces + 1,
+                  allowance=allowance, phase_g=g, sun=sun)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bounces", [2, 8])
+def test_multiple_scattering_hg_agreement(bounces, tmp_path):
+    """HG g = 0.6, albedo 0.99, the sky and a direct sun behind the blob: our exact
+    single scattering plus the similarity relation's bounces 2..N against ``volpath``
+    with ``max_depth = N + 1``, with `SIMILARITY_ALLOWANCE` (its sensitivity there)."""
+    _ms_agree("gaussian_blob", 0.6, bounces, tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["sphere_cloud", "wdas_cloud"])
+@pytest.mark.parametrize("g", [0.0, 0.6])
+def test_multiple_scattering_cloud_agreement(scene, g, tmp_path):
+    """Eight bounces (``max_depth = 9``) at albedo 0.99 on the procedural cloud and the
+    Disney cloud downsampled to 16^3 (skipped without ``../shared/data``), isotropic
+    (with `BOUNCE_GRID_ALLOWANCE`) and HG g = 0.6 (with `SIMILARITY_ALLOWANCE`), the sky
+    and a direct sun."""
+    _ms_agree(scene, g, 8, tmp_path)
