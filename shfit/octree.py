@@ -38,13 +38,15 @@ leaf's fit depends only on its own box, so the tree is refined leaf by leaf:
    fits their 8 children on the parent's support samples. A child whose support holds
    no occupied voxel (no sample, without an occupancy volume) is dropped: empty space
    needs no fit.
-3. A split is accepted only when every kept child has at least ``margin * m`` samples
-   (``m`` the basis size of the larger degree) and an equilibrated Gram below
-   `shfit.fit.cond_limit`, and the children's held-out error per unit window mass is
-   below `SPLIT_GAIN` times the parent's (``sum E_c / sum M_c < 0.9 E_p / M_p``);
-   otherwise the parent is refused for good. A leaf already at round-off
-   (`ERR_FLOOR`) is never split. So no leaf is ever ill conditioned by a split: the rule, not a
-   ridge, keeps every cell conditioned.
+3. A child *fits* when it has at least ``margin * m`` samples (``m`` the basis size of
+   the larger degree) and an equilibrated Gram below `shfit.fit.cond_limit`. A split
+   is accepted when at least one child fits and the fitting children's held-out error
+   per unit window mass is below `SPLIT_GAIN` times the parent's (``sum E_c / sum M_c
+   < 0.9 E_p / M_p``); otherwise the parent is refused for good. A child too thin to
+   fit (the cloud's fringe) *inherits* its parent's polynomial, re-expressed exactly in
+   its own coordinates (`_restriction`), and is not split again. A leaf already at
+   round-off (`ERR_FLOOR`) is never split. So no leaf is ever ill conditioned by a
+   split: the rule, not a ridge, keeps every cell conditioned.
 4. A root cell that is ill conditioned at the requested degree (a sliver of cloud in a
    corner) fits the next lower degree, down to 0 (its higher coefficients are zero in
    the nested basis); a root cell with no sample at all is dropped. `fit_octree`
@@ -103,6 +105,7 @@ from .fit import (
     fit_polynomial,
     num_terms,
     poly_basis,
+    poly_exponents,
     solve_batched,
 )
 from .volume import Volume
@@ -149,6 +152,12 @@ LEVERAGE_MAX = 0.95
 #: Sample slots (boxes x samples per box) of one batched box fit: bounds its memory
 #: (``slots * R`` values gathered) and fixes its shape.
 BATCH_SLOTS = 1 << 16
+#: Largest finest-half-lattice grid on which `fit_octree` counts the candidates (2^21
+#: cells: a 128^3 lattice, depth 4 from 4 root cells); beyond it every level's 8
+#: cells are blended (exact as well, only slower).
+COUNT_POINTS_MAX = 1 << 21
+#: Highest local degree (as `shfit.fit.fit_local`).
+MAX_DEGREE_BLOCK = 4
 #: Points per evaluation chunk (static).
 DEFAULT_CHUNK = 4096
 #: Rounds of refinement at most (each round at least one split or it stops).
@@ -339,6 +348,8 @@ class OctreePoly(TransferField):
         leaf_centre: ``(L, 3)`` each leaf's centre (diagnostic).
         depth: deepest level present (static); max_candidates: leaves with a positive
             bump at any point, at most (static).
+        refine_stats: static ``((name, count), ...)``: splits made, refused for too
+            few samples / ill conditioning / no gain, and children that inherited.
     """
 
     _stored: ClassVar[tuple[str, ...]] = ("coeffs", "coeffs_hi", "background")
@@ -361,6 +372,7 @@ class OctreePoly(TransferField):
     chunk: int = eqx.field(static=True, default=DEFAULT_CHUNK)
     coeffs_hi: Array | None = None
     degrees: tuple | None = eqx.field(static=True, default=None)
+    refine_stats: tuple = eqx.field(static=True, default=())
 
     # -- lookup
     def _lookup(self, gc, lev):
@@ -732,6 +744,7 @@ def fit_octree(points: ArrayLike, values: ArrayLike, *,
         todo = todo[~good]
 
     # refinement
+    stats = dict(splits=0, refused_samples=0, refused_cond=0, refused_gain=0, inherited=0)
     oct_offsets = _OFFS8
     floor = ERR_FLOOR * float(jnp.sum(w[:, None] * cw * values ** 2) / jnp.sum(w))
     for lf in leaves:
@@ -773,38 +786,87 @@ def fit_octree(points: ArrayLike, values: ArrayLike, *,
         for i in take:
             sel = np.flatnonzero(kids_par == i)
             lf = leaves[i]
-            ok = (sel.size > 0 and np.all(fits.count[sel] >= need)
-                  and np.all(fits.cond[sel] <= limit)
-                  and fits.err[sel].sum() / max(fits.mass[sel].sum(), 1e-300)
-                  < SPLIT_GAIN * lf["err"] / max(lf["mass"], 1e-300))
-            if not ok:
+            fits_ok = (fits.count[sel] >= need) & (fits.cond[sel] <= limit)
+            if not fits_ok.any():
                 lf["final"] = True
+                stats["refused_samples" if np.all(fits.count[sel] < need)
+                      else "refused_cond"] += 1
+                continue
+            own = sel[fits_ok]
+            if not (fits.err[own].sum() / max(fits.mass[own].sum(), 1e-300)
+                    < SPLIT_GAIN * lf["err"] / max(lf["mass"], 1e-300)):
+                lf["final"] = True
+                stats["refused_gain"] += 1
                 continue
             remove.append(i)
-            add_fits(lf["level"] + 1, kids_g[sel],
-                     _Fits([cc[sel] for cc in fits.coeffs], fits.cond[sel], fits.count[sel],
-                           fits.mass[sel], fits.err[sel]), [rows[j] for j in sel], dmax)
-            for lf_new in leaves[-sel.size:]:
+            stats["splits"] += 1
+            add_fits(lf["level"] + 1, kids_g[own],
+                     _Fits([cc[own] for cc in fits.coeffs], fits.cond[own], fits.count[own],
+                           fits.mass[own], fits.err[own]), [rows[j] for j in own], dmax)
+            for lf_new in leaves[-own.size:]:
                 lf_new["final"] |= lf_new["err"] <= floor * lf_new["mass"]
+            # a child too thin to fit inherits its parent's polynomial (re-expressed in
+            # its own coordinates: exact, the same polynomial), and is not split again
+            for j in sel[~fits_ok]:
+                octant = kids_g[j] - 2 * np.asarray(lf["g"])
+                blocks = [_restrict(c, octant, basis) for c in lf["coeffs"]]
+                leaves.append(dict(level=lf["level"] + 1, g=tuple(int(a) for a in kids_g[j]),
+                                   coeffs=blocks, cond=lf["cond"], count=int(fits.count[j]),
+                                   mass=0.0, err=0.0, deg=lf["deg"], rows=rows[j],
+                                   final=True))
+                stats["inherited"] += 1
         drop = set(remove)
         leaves = [lf for i, lf in enumerate(leaves) if i not in drop]
 
     field = _assemble(leaves, dims0, lo, h0, dt, value_shape, dmax, degrees, basis, chunk,
                       points, values, w, ridge)
+    field = dataclasses.replace(field, refine_stats=tuple(stats.items()))
     # exact largest number of positive bumps: at every finest-half-lattice cell centre
+    # (above COUNT_POINTS_MAX cells, all 8 (depth + 1) candidates are kept: exact too)
     D = field.depth
     res = dims0 * 2 ** (D + 1)
-    ax = [lo[a] + (np.arange(res[a]) + 0.5) * (extent[a] / res[a]) for a in range(3)]
-    grid = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
-    cnt = field.support_count(jnp.asarray(grid, dt))
-    kmax = max(1, int(jnp.max(cnt)))
-    field = dataclasses.replace(field, max_candidates=kmax)
+    if int(np.prod(res)) <= COUNT_POINTS_MAX:
+        ax = [lo[a] + (np.arange(res[a]) + 0.5) * (extent[a] / res[a]) for a in range(3)]
+        grid = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
+        cnt = field.support_count(jnp.asarray(grid, dt))
+        field = dataclasses.replace(field, max_candidates=max(1, int(jnp.max(cnt))))
     bad = int(np.sum(np.asarray(field.cond_cells) > limit))
     if bad:  # only a root cell of degree 0 can get here (its fit is a weighted mean)
         warnings.warn(IllConditionedFitWarning(
             f"{fn}: {bad} of {field.n_cells} leaves are above the condition limit"
             f" {limit:.0e}", cond=field.cond), stacklevel=2)
     return field.with_storage(storage_dtype)
+
+
+@functools.cache
+def _restriction(degree: int, basis: str, octant: tuple) -> np.ndarray:
+    """``T`` ``(m, m)`` with ``c_child = T c_parent``: a parent's polynomial in the
+    coordinates of its child at ``octant`` (``u_parent = u_child / 2 + (octant - 1/2) /
+    2``; total degree is kept by an affine map, so the fit on the ``(d + 1)^3``
+    Gauss-Legendre nodes is exact), float64."""
+    ex = poly_exponents(degree).astype(np.int64)
+    x, _ = np.polynomial.legendre.leggauss(degree + 1)
+    nodes = np.stack(np.meshgrid(x, x, x, indexing="ij"), -1).reshape(-1, 3)
+
+    def design(u):
+        if basis == "legendre":
+            V = np.polynomial.legendre.legvander(u, degree) * np.sqrt(2 * np.arange(degree + 1)
+                                                                      + 1.0)
+        else:
+            V = np.polynomial.polynomial.polyvander(u, degree)
+        return V[:, 0, ex[:, 0]] * V[:, 1, ex[:, 1]] * V[:, 2, ex[:, 2]]
+
+    off = (np.asarray(octant, np.float64) - 0.5) / 2.0
+    T, *_ = np.linalg.lstsq(design(nodes), design(nodes / 2.0 + off), rcond=None)
+    return T
+
+
+def _restrict(c, octant, basis):
+    """A coefficient block ``(m_g, r)`` re-expressed in its child's coordinates."""
+    m = c.shape[0]
+    degree = next(d for d in range(MAX_DEGREE_BLOCK + 1) if num_terms(d) == m)
+    T = _restriction(degree, basis, tuple(int(o) for o in octant))
+    return (T @ np.asarray(c, np.float64)).astype(c.dtype)
 
 
 def _pad_block(c, m):
