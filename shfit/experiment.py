@@ -825,8 +825,12 @@ def stage_reference(setup: RunSetup, cache: Cache, keep: dict | None = None
         ti, run_s, comp_s = timed(lambda: render.render_reference_images(
             volume, setup.env, setup.camera, directions=cfg.render.reference_directions,
             shadow_step=setup.vis_step, **setup.lit_kw, **setup.render_kw), repeat=False)
-        img = render.compose(ti, jnp.eye(3, dtype=ti.transfer.dtype), setup.env)
-        img, ms = _plus_ms(setup, img, "reference")
+        single = render.compose(ti, jnp.eye(3, dtype=ti.transfer.dtype), setup.env)
+        img, ms = _plus_ms(setup, single, "reference")
+        if setup.ms is not None:
+            # the reference's single scattering scored against itself with bounces 2..N:
+            # the image error of leaving multiple scattering out
+            ms["single_scattering_image"] = metrics.image_error(np.asarray(single), img)[0]
         if keep is not None:
             keep["reference"] = _reference_for_viewer(ti, img, setup)
         return dict(storage_bytes=_density_bytes(volume), precompute_s=ms.get("ms_s", 0.0),
