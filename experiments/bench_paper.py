@@ -826,6 +826,11 @@ def main(argv=None):
                         "extrapolate (4000; 0 quick: every naive build extrapolated)")
     p.add_argument("--naive-sample", type=int,
                    help="nodes the naive build is timed on when extrapolated (2048; 256 quick)")
+    p.add_argument("--models", default="global,local,mls",
+                   help="fitted models, a comma list of global, local, mls (default all)")
+    p.add_argument("--dense", default=None,
+                   help="dense grids' nodes on the long axis, a comma list (default "
+                        "5,8,12,20,40 and the config's grid; 5,20 quick)")
     p.add_argument("--out", type=Path, default=None,
                    help="results JSON (default results/bench_paper.json;"
                         " bench_paper_quick.json with --quick)")
@@ -840,7 +845,9 @@ def main(argv=None):
     a.naive_sample = a.naive_sample or (256 if q else 2048)
     a.naive_max_nodes = (0 if q else 4000) if a.naive_max_nodes is None else \
         a.naive_max_nodes
-    a.models = ["global", "local", "mls"]
+    a.models = [m.strip() for m in a.models.split(",") if m.strip()]
+    if not a.models or any(m not in ("global", "local", "mls") for m in a.models):
+        p.error(f"--models: {a.models!r}; expected a comma list of global, local, mls")
     a.counts = [256] if q else [250, 1000, 4000]
     a.mls_counts = [256] if q else [1000]
     a.placement_count = a.counts[0] if q else 1000
@@ -848,6 +855,12 @@ def main(argv=None):
     a.weight_counts = [256] if q else [1000]  # the weighted pairs: at this count
     a.weights = list(WEIGHTS)
     ladder = [5, 20] if q else [5, 8, 12, 20, 40]  # and each config's grid
+    own_ladder = bool(a.dense)
+    if own_ladder:
+        try:
+            ladder = sorted({int(x) for x in a.dense.split(",")})
+        except ValueError:
+            p.error(f"--dense {a.dense!r}: expected a comma list of ints")
     t0 = time.perf_counter()
     result = dict(machine=machine_facts(), quick=q, sizes=sizes, paper=PAPER,
                   targets=TARGETS, scenes={},
@@ -866,6 +879,8 @@ def main(argv=None):
             continue
         a.size = sizes[key]
         a.dense_baseline = 20 if q else cfg.dense.resolution
+        if own_ladder and a.dense_baseline not in ladder:  # --dense: that ladder only
+            a.dense_baseline = max(ladder)
         a.dense = sorted({*ladder, a.dense_baseline})
         sc = BenchScene(cfg, a.size, a.size)
         res = bench_scene(sc, a)
