@@ -702,6 +702,9 @@ def front_panel(ax, points, xkey: str, *, ykey: str = "flip", floor: float | Non
                 label="Pareto front (all fields)")
     if floor is not None:
         ax.axhline(floor, color="k", ls="--", lw=1, label=floor_label)
+    from matplotlib.ticker import NullFormatter
+
     ax.set_xscale("log")
     ax.set_yscale("log")
+    ax.xaxis.set_minor_formatter(NullFormatter())  # decades only: minor labels overlap
     ax.grid(True, which="both", alpha=0.3)
