@@ -749,6 +749,19 @@ def _compile(r):
     return sum(c) if c else None
 
 
+def _runs_lines(result: dict) -> list[str]:
+    """The processes a merged result came from (``runs``), each with its commit, command,
+    wall time and load; nothing for a single run."""
+    runs = result.get("runs") or []
+    if not runs:
+        return []
+    return ["Scenes measured as separate processes on the same machine (each scene's "
+            "own commit and load are in its `scene_machine`):", ""] + [
+        f"- `{r['command']}` at `{r['git'][:9]}`{' (dirty)' if r['dirty'] else ''}: "
+        f"{', '.join(r['scenes'])}, {r['wall_s'] / 60:.1f} min, load "
+        f"{r['loadavg_start'][0]:.1f} -> {r['loadavg_end'][0]:.1f}" for r in runs] + [""]
+
+
 def markdown(result: dict, a) -> str:
     m = result["machine"]
     L = ["# The paper's table, measured", "",
@@ -760,6 +773,7 @@ def markdown(result: dict, a) -> str:
          f"{result['wall_s'] / 60:.1f} min wall ("
          + ", ".join(f"{k} {r['wall_s'] / 60:.1f} min" for k, r in result["scenes"].items()
                      if "wall_s" in r) + ").", "",
+         *_runs_lines(result),
          f"Paper (2006): storage {PAPER['storage_ratio']:.0f}x smaller (30 MB -> 28 kB), "
          f"precompute {PAPER['precompute_ratio']:.0f}x faster (47 min -> 55 s), render "
          f"{PAPER['render_ratio']:.0f}x faster than trilinear lookups in the dense grid.", ""]
