@@ -64,7 +64,12 @@ the strength are then `fit_light`'s own linear solve at the recovered direction
 most ``||db_w|| / ||b_w|| / sigma_min`` radians (``sigma_min``: the projected
 residual's Jacobian's smallest singular value per radian,
 `SunDirFit.direction_sensitivity`); a noise-free image gives the direction to a few
-float32 ulps of the residual over ``sigma_min`` (tests/test_inverse.py).
+float32 ulps of the residual over ``sigma_min`` (tests/test_inverse.py). Measured on
+our reference render of a 32^3 cloud (experiments/bench_inverse.py, 64x64, 3 bands, the
+sky's pixels discounted): 0.70 degrees from the scan's guess and from a guess 20
+degrees off alike (the SH model's own bias against the full-frequency reference), the
+strength to 5.5%, 0.87 degrees under 1% noise (first-order bound 8.8 degrees); a
+held-out view relit with the recovered sky and sun, FLIP 0.0058.
 
 **Density from several views** (`fit_density`). Gradient descent on the mean squared
 image error over all views, through `shfit.render.render_image(..., differentiable=True)`
@@ -94,8 +99,14 @@ image error over all views, through `shfit.render.render_image(..., differentiab
   (``jax.image.resize``, cell-centred: the grid convention of docs/design.md), with a
   fresh Adam state.
 - *Memory.* Each view's render and loss is wrapped in ``jax.checkpoint``: the backward
-  pass recomputes one view's march at a time instead of keeping every view's residuals,
-  so memory is that of one view's reverse-mode march whatever the number of views.
+  pass recomputes one view's march at a time instead of keeping every view's residuals.
+  Measured (experiments/bench_inverse.py, XLA's compiled memory analysis of the
+  gradient step at 32^3, 32x32 views, 3 bands, a 16^3 transfer grid of 32 directions):
+  1116 MiB of temporaries for 1 view, 1222 MiB for 4, *the same with and without* the
+  checkpoint: the step's memory is the reverse-mode shadow march of the differentiated
+  transfer grid (shared by the views; bounded by `DEFAULT_TRANSFER_RESOLUTION` and the
+  directions), and each view adds ~36 MiB either way (why the checkpoint saves nothing
+  at this size is not established), so 24 GiB holds hundreds of such views at 32^3.
 - The camera-ray step is half a voxel of the current level and every ray is marched
   through the whole box (`shfit.render.full_occupancy`): empty space may fill in.
 """
@@ -620,6 +631,11 @@ def _sun_jacobian(problem: _SunProblem, u):
     return jax.jacfwd(problem)(u)
 
 
+@eqx.filter_jit
+def _sun_residual_norm(problem: _SunProblem, u):
+    return jnp.linalg.norm(problem(u))
+
+
 def _fit_sun_direction(volume, camera, ti, bands, b, w, background, g, init, step):
     """Recover the sun's direction (module docstring): returns the unit direction
     (numpy), the `SunDirFit` and ``ti`` with the sun's channel at that direction."""
@@ -661,11 +677,11 @@ def _fit_sun_direction(volume, camera, ti, bands, b, w, background, g, init, ste
     s_max = float(sigma(problem_at(s0), u0)[0])
     scale = 1.0 / s_max if np.isfinite(s_max) and s_max > 0 else 1.0
     problem = problem_at(s0, scale)
-    r0 = float(jnp.linalg.norm(problem(u0))) / scale
+    r0 = float(_sun_residual_norm(problem, u0)) / scale
     sol = _sun_solve(problem)
     u = jax.block_until_ready(sol.value)
     s = problem.direction(u)
-    r1 = float(jnp.linalg.norm(problem(u))) / scale
+    r1 = float(_sun_residual_norm(problem, u)) / scale
     if not (np.isfinite(r1) and r1 <= r0):  # never worse than the guess
         u, s, r1 = u0, jnp.asarray(s0, dt), r0
     s_np = np.asarray(s, np.float64)
