@@ -71,9 +71,10 @@ Sections and keys (defaults in brackets):
     ``model = "octree"`` (`shfit.octree.fit_octree`): the local model's cells refined
     as an octree by the held-out weighted residual, from ``octree_cells`` [3] root
     cells on the long axis, at most ``octree_max_depth`` [3] levels deeper and
-    ``octree_max_cells`` [512] leaves, a split only when each child holds
-    ``octree_margin`` [3.0] samples per basis function (``local_degree``,
-    ``local_degree_high`` as the local model's);
+    ``octree_max_cells`` [512] leaves, a child fitted only where it holds
+    ``octree_margin`` [1.5] samples per basis function (``local_degree``,
+    ``local_degree_high`` as the local model's; a thinner child inherits its parent's
+    polynomial);
     ``weights`` ["none"]: importance weights of the least-squares fits
     (`shfit.weights.point_weights`): ``"none"``, ``"density"`` (sigma_t), ``"camera"``
     (sigma_t times the transmittance to the camera) or ``"views"`` (that averaged over
@@ -256,7 +257,7 @@ class FitConfig:
     octree_cells: int = F(3, **_range(1, 64))
     octree_max_depth: int = F(3, **_range(0, 8))
     octree_max_cells: int = F(512, **_range(1, 1_000_000))
-    octree_margin: float = F(3.0, **_range(1.0, 1000.0))
+    octree_margin: float = F(1.5, **_range(1.0, 1000.0))
     mls_degree: int = F(1, **_range(0, 2))
     neighbors: int = F(32, **_range(4, 256))
     weights: str = F("none", **_choice("none", "density", "camera", "views"))

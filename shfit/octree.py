@@ -74,9 +74,36 @@ per-pixel clamp at zero of `shfit.shading` is what keeps radiance non-negative; 
 octree changes nothing there (a fit of a non-negative field can still dip below zero).
 
 Measured (default scene, configs/default.toml: sphere cloud 64^3, 2000 density
-samples, 96x96 FLIP, direct sun, local degree (2, 1), float32, 2-core CPU under shared
-load; /tmp script, not a benchmark; see `MEASURED` for the numbers and the defaults'
-choice).
+samples, 96x96 FLIP against the reference, direct sun (its transmittance fitted by the
+same model), local degree (2, 1), unweighted, float32; the run's own stages
+(`shfit.experiment.stage_fit`) from a /tmp script on a 2-core CPU at load ~20, so
+times are noisy and only ratios within one process mean anything):
+
+=====================  =======  =======  ============  =========  ========
+field                  FLIP     storage  precompute s  render s   max cond
+=====================  =======  =======  ============  =========  ========
+local, 10 cells        0.0227   232 kB   14.6          0.75       9.9e4
+octree 3/512, m 3      0.0266   192 kB   43.3          4.90       9.2e4
+octree 4/512, m 3      0.0260   204 kB   32.1          2.61       9.9e4
+octree 3/512, m 2      0.0228   206 kB   27.6          2.41       9.2e4
+octree 3/512, m 1.5    0.0220   204 kB   24.1          2.75       9.2e4
+octree 4/512, m 2      0.0234   205 kB   11.6          4.65       9.9e4
+octree 3/384, m 2      0.0237   154 kB    8.9          2.77       9.2e4
+=====================  =======  =======  ============  =========  ========
+
+(``octree b/L, m``: ``base_cells`` / ``max_cells``, ``margin``; the first four rows
+in one process, the last three in a second.) At ``margin``
+1.5 the octree is 3% better in FLIP than the fixed lattice with 12% less storage, and
+at 384 leaves it is 4% worse with 34% less: a small gain, not a new regime. It
+renders about 3x slower (16-18 candidate bumps per sample against
+`shfit.fit.LocalPoly`'s 8, plus the per-level lookups). No leaf is ill conditioned in
+any run (the split rule), no pixel is negative. Before children could inherit (a
+split then needed every child to fit), refinement stalled at ~80 leaves on the cloud's
+fringe: FLIP 0.0525 at 31 kB whatever the budget. The defaults (`DEFAULT_BASE_CELLS`
+3, `DEFAULT_MAX_CELLS` 512, `DEFAULT_MARGIN` 1.5, `DEFAULT_MAX_DEPTH` 3) are the best of
+these at the lattice's storage (``margin`` 1.5: 15 samples for the 10 terms of
+degree 2; conditioning is checked on its own). Not measured: the Disney cloud (no
+time at this load).
 """
 
 from __future__ import annotations
@@ -134,7 +161,7 @@ DEFAULT_MAX_DEPTH = 3
 DEFAULT_MAX_CELLS = 512
 #: Samples (in the child's support, positive weight) per basis function a child needs
 #: before its parent may split.
-DEFAULT_MARGIN = 3.0
+DEFAULT_MARGIN = 1.5
 #: Largest supported ``max_depth`` (the finest lattice is ``base * 2^depth`` cells on
 #: the long axis; int32 lattice codes).
 MAX_DEPTH = 8
