@@ -889,16 +889,23 @@ def field_targets(res) -> list[dict]:
                                f"{len(ok)} fields at <= {T['flip_at']:g})",
                         want=f"<= {T['flip_at']:g}", measured=fl[id(best)],
                         reached=bool(ok)))
-        inside = [r for r in fits if r["equal_error"][ln]["storage"]["bracket"] == "inside"]
-        pool = [r for r in inside if fl[id(r)] <= T["flip_at"]] or inside
+        # Bracketed fits, and those better than every grid (their ratio a lower bound:
+        # one of at least the target meets it).
+        inside = [r for r in fits if r["equal_error"][ln]["storage"]["bracket"]
+                  in ("inside", "finer")]
+        pool = [r for r in inside if fl[id(r)] <= T["flip_at"]] or \
+            [r for r in inside if r["equal_error"][ln]["storage"]["bracket"] == "inside"]
         if pool:
             b = max(pool, key=lambda r: r["equal_error"][ln]["storage"]["ratio"])
             e = b["equal_error"][ln]
             at = fl[id(b)] <= T["flip_at"]
             v = e["storage"]["ratio"]
+            lower = e["storage"]["bracket"] == "finer"
             out.append(dict(target=f"{ln}: storage, dense at equal FLIP / field "
                                    f"({b['label']}, FLIP {fl[id(b)]:.4f}"
-                                   + ("" if at else f"; none at <= {T['flip_at']:g}") + ")",
+                                   + ("" if at else f"; none at <= {T['flip_at']:g}")
+                                   + ("; a lower bound: finer than every grid" if lower
+                                      else "") + ")",
                             want=f">= {T['storage_ratio']:g}x", measured=v,
                             reached=bool(at and v >= T["storage_ratio"])))
             p = e["precompute"]
