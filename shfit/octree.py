@@ -63,9 +63,10 @@ boundaries lie on the level-``depth + 1`` lattice, so the number of leaves whose
 is positive is constant inside each of its cells: `fit_octree` counts it at every
 such cell's centre, and that maximum is the static ``max_candidates``; evaluation keeps
 the ``max_candidates`` largest bumps of the ``8 (depth + 1)`` (`jax.lax.top_k`) and
-evaluates only those polynomials. ``storage_bytes`` counts the coefficients, the root
-grid, the child table, the box and the background (the per-leaf condition numbers and
-degrees are diagnostics, not read at render time).
+evaluates only those polynomials, where that saves at least half (`TOPK_FRACTION`).
+``storage_bytes`` counts the coefficients, the root grid, the child table, the box
+and the background (the per-leaf condition numbers, levels, degrees and centres are
+diagnostics, not read at render time).
 
 Rendering: the two-pass packed path, as `shfit.fit.LocalPoly` (a blend of several
 polynomials per sample costs more in-line than packed; `shfit.shading.two_pass_by_default`),
@@ -95,8 +96,9 @@ octree 3/384, m 2      0.0237   154 kB    8.9          2.77       9.2e4
 in one process, the last three in a second.) At ``margin``
 1.5 the octree is 3% better in FLIP than the fixed lattice with 12% less storage, and
 at 384 leaves it is 4% worse with 34% less: a small gain, not a new regime. It
-renders about 3x slower (16-18 candidate bumps per sample against
-`shfit.fit.LocalPoly`'s 8, plus the per-level lookups). No leaf is ill conditioned in
+renders about 3x slower (16-18 positive bumps per sample, 24 looked up at depth 2,
+against `shfit.fit.LocalPoly`'s 8; these renders used `jax.lax.top_k` to 16-18,
+`TOPK_FRACTION` now blends all 24, 16% faster). No leaf is ill conditioned in
 any run (the split rule), no pixel is negative. Before children could inherit (a
 split then needed every child to fit), refinement stalled at ~80 leaves on the cloud's
 fringe: FLIP 0.0525 at 31 kB whatever the budget. The defaults (`DEFAULT_BASE_CELLS`
@@ -146,6 +148,7 @@ __all__ = [
     "DEFAULT_MARGIN",
     "SPLIT_FRACTION",
     "LEVERAGE_MAX",
+    "TOPK_FRACTION",
     "SPLIT_GAIN",
     "ERR_FLOOR",
     "BATCH_SLOTS",
@@ -185,6 +188,12 @@ BATCH_SLOTS = 1 << 16
 COUNT_POINTS_MAX = 1 << 21
 #: Highest local degree (as `shfit.fit.fit_local`).
 MAX_DEGREE_BLOCK = 4
+#: Evaluation keeps only the ``max_candidates`` largest bumps (`jax.lax.top_k`) when
+#: that is at most this fraction of the ``8 (depth + 1)`` candidates; otherwise it
+#: blends them all (zero bumps add nothing). Measured on the default scene's tree
+#: (507 leaves, depth 2, 16 of 24 candidates, folded, 200k points, 2-core CPU):
+#: top_k 1.56 s, all 1.31 s (`shfit.fit.LocalPoly` of 10 cells: 0.43 s).
+TOPK_FRACTION = 0.5
 #: Points per evaluation chunk (static).
 DEFAULT_CHUNK = 4096
 #: Rounds of refinement at most (each round at least one split or it stops).
@@ -439,7 +448,7 @@ class OctreePoly(TransferField):
     def _eval_chunk(self, x):
         dt = x.dtype
         w, ids, u = self._candidates(x)
-        if self.max_candidates < w.shape[1]:
+        if TOPK_FRACTION * w.shape[1] >= self.max_candidates:
             w, k = jax.lax.top_k(w, self.max_candidates)
             ids = jnp.take_along_axis(ids, k, 1)
             u = jnp.take_along_axis(u, k[..., None], 1)
