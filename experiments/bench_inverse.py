@@ -34,7 +34,9 @@ Sun. A direct sun's direction and strength from the fitting view's reference ren
 (`fit_light(..., fit_sun_dir=True)`): from the coarse scan's guess, from a guess 20
 degrees off, and under 1% noise; the held-out view relit with the recovered sky and sun.
 
-    python experiments/bench_inverse.py            # full: ~20 min on 2 busy cores
+    python experiments/bench_inverse.py            # full: 41 min at load 20 -> 11
+                                                   # (2 cores; the memory part's four
+                                                   # 32^3 compiles: 13 min of it)
     python experiments/bench_inverse.py --quick    # smoke: ~3 min, *_quick.json
 """
 
