@@ -629,7 +629,7 @@ def scene_markdown(res: dict, a) -> str:
     s = res["scene"]
     rows = res["rows"]
     L = [f"### {s['name']} ({'x'.join(map(str, s['shape']))} voxels, {s['bands']} SH bands)",
-         "",
+         "", *([f"Note: {res['note']}.", ""] if res.get("note") else []),
          f"Render times and image error (FLIP, PSNR) both at {s['size'][0]}x{s['size'][1]}"
          " (timed_size = error_size), against the reference "
          f"({s['reference_directions']} directions). Ratios are to the dense grid with "

@@ -331,6 +331,11 @@ def source_line(name: str, d: dict) -> str:
             f" at the start, {p['load'][1]:.1f} at the end" if p["load"][1] is not None
             else " at the start")
     cmd = f" by `{p['command']}`" if p["command"] else ""
+    runs = d.get("runs") if isinstance(d, dict) else None
+    if runs and len({r.get("git") for r in runs}) > 1:  # a merge of runs at several commits
+        prov = "commits " + ", ".join(
+            f"`{(r.get('git') or '?')[:9]}` ({', '.join(r.get('scenes', []))})"
+            + (" with uncommitted changes" if r.get("dirty") else "") for r in runs)
     return (f"Source: `experiments/results/{name}.json`{cmd}, {prov}; measured on a {cpu}"
             f"{load}; times are CPU wall seconds.")
 
@@ -433,7 +438,9 @@ def block_paper_table(_name) -> list[str]:
     return [f"{shape} sphere cloud, {s.get('bands')} SH bands; {paper_sizes(d, sc)}; "
             "render s is the median of the compiled calls (min–max):", "",
             *table(["method", "storage", "precompute s", "render s", "FLIP"], out), "",
-            floor_sentence(rows), "", *_fronts_line(sc), source_line("bench_paper", d)]
+            floor_sentence(rows), "", *_fronts_line(sc),
+            *([f"Note: {sc['note']}.", ""] if sc.get("note") else []),
+            source_line("bench_paper", d)]
 
 
 def _fronts_line(sc: dict) -> list[str]:
