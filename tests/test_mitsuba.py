@@ -377,11 +377,15 @@ def test_agreement(name, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scene, g", [("gaussian_blob", 0.6), ("gaussian_blob", -0.3),
-                                      ("sphere_cloud", 0.6)])
+                                      ("sphere_cloud", 0.6), ("sphere_cloud", -0.3),
+                                      ("wdas_cloud", 0.6), ("wdas_cloud", -0.3)])
 def test_hg_agreement(scene, g, tmp_path):
     """Henyey-Greenstein single scattering (Mitsuba's ``hg``, the same sign of ``g``)
-    on the blob under the sky with its sun lobe: the reference integrates the phase
-    directly (on the procedural cloud too). Sensitivity (blob): our image with the sign
+    on the blob, the procedural cloud and the Disney cloud (skipped without
+    ``../shared/data``) under the sky with its sun lobe: the reference integrates the
+    phase directly (measured on the clouds, g = 0.6 / -0.3: rel. MSE 1.5e-4 / 1.0e-3
+    (procedural) and 1.4e-4 / 9.6e-4 (Disney) against Mitsuba's own 1.4e-4 / 9.4e-4 and
+    1.0e-4 / 9.6e-4). Sensitivity (blob): our image with the sign
     of g flipped moves the summed
     difference over the covered pixels by +84 (g = 0.6) and -48 (g = -0.3), against a
     bound of about 1.5 to 3 (check 3)."""
