@@ -569,5 +569,14 @@ def test_multiple_scattering_cloud_agreement(scene, g, tmp_path):
     """Eight bounces (``max_depth = 9``) at albedo 0.99 on the procedural cloud and the
     Disney cloud downsampled to 16^3 (skipped without ``../shared/data``), isotropic
     (with `BOUNCE_GRID_ALLOWANCE`) and HG g = 0.6 (with `SIMILARITY_ALLOWANCE`), the sky
-    and a direct sun."""
+    and a direct sun.
+
+    Not tested, because they do not agree (measured, 16 seeds x 64 spp): N = 2 on these
+    clouds. At g = 0 our bounce light is -44% (procedural) and -21% (Disney) off
+    Mitsuba's ``max_depth = 3`` on the 16^3 grid, converging with the grid at about first
+    order on the procedural cloud (-44%, -25%, -16% at 16^3, 24^3, 32^3: the sweep's
+    node-sampled source and its O(h) diffusion); at N = 8 the same grids are -4% / -7%
+    (partly compensating errors across bounces). At g = 0.6 the similarity relation's
+    N = 2 is +51% while leaving the bounces out is -49%, so no check there could tell
+    the bounces from none."""
     _ms_agree(scene, g, 8, tmp_path)
