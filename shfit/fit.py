@@ -80,6 +80,7 @@ __all__ = [
     "fit_polynomial_in_box",
     "fit_mls",
     "fit_local",
+    "fold_cells_light",
     "poly_exponents",
     "poly_basis",
     "basis_amplification",
@@ -1023,20 +1024,30 @@ class LocalPoly(TransferField):
         """The partition of unity of ``t @ light_sh`` (every cell's and the background's
         coefficients folded; with per-band degrees both blocks fold into one block of
         the larger degree), or None unless the values are plain SH vectors ``(K,)``."""
-        light_sh = jnp.asarray(light_sh)
-        if self.value_shape != (light_sh.shape[0],):
-            return None
-        bg = dataclasses.replace(self.background, coeffs=_fold(self.background.coeffs, light_sh),
-                                 value_shape=(3,))
-        r1 = self.coeffs.shape[-1]
-        coeffs = _fold(self.coeffs, light_sh[:r1])
-        if self.coeffs_hi is not None:
-            m = num_terms(self.degree)
-            hi = _fold(self.coeffs_hi, light_sh[r1:])
-            pad = lambda a: jnp.pad(a, ((0, 0), (0, m - a.shape[1]), (0, 0)))  # noqa: E731
-            coeffs = pad(coeffs) + pad(hi)
-        return dataclasses.replace(self, coeffs=coeffs, background=bg, value_shape=(3,),
-                                   coeffs_hi=None, degrees=None)
+        return fold_cells_light(self, light_sh)
+
+
+def fold_cells_light(field, light_sh: Float[ArrayLike, "K 3"]):
+    """``fold_light`` of a field of per-cell polynomials with a background fit and
+    optional per-band blocks (fields ``coeffs (cells, m, K1)``, ``coeffs_hi``,
+    ``background``, ``degree``, ``degrees``, ``value_shape``: `LocalPoly`,
+    `shfit.octree.OctreePoly`): every cell's and the background's coefficients folded
+    with the light in the compute dtype, both band blocks into one block of the larger
+    degree; None unless the values are plain SH vectors ``(K,)``."""
+    light_sh = jnp.asarray(light_sh)
+    if field.value_shape != (light_sh.shape[0],):
+        return None
+    bg = dataclasses.replace(field.background, coeffs=_fold(field.background.coeffs, light_sh),
+                             value_shape=(3,))
+    r1 = field.coeffs.shape[-1]
+    coeffs = _fold(field.coeffs, light_sh[:r1])
+    if field.coeffs_hi is not None:
+        m = num_terms(field.degree)
+        hi = _fold(field.coeffs_hi, light_sh[r1:])
+        pad = lambda a: jnp.pad(a, ((0, 0), (0, m - a.shape[1]), (0, 0)))  # noqa: E731
+        coeffs = pad(coeffs) + pad(hi)
+    return dataclasses.replace(field, coeffs=coeffs, background=bg, value_shape=(3,),
+                               coeffs_hi=None, degrees=None)
 
 
 @functools.partial(jax.jit, static_argnames=("n_cells", "degree", "basis", "chunk"))

@@ -132,6 +132,7 @@ from .fit import (
     cond_limit,
     factor_batched,
     fit_polynomial,
+    fold_cells_light,
     num_terms,
     poly_basis,
     poly_exponents,
@@ -541,22 +542,7 @@ class OctreePoly(TransferField):
         folded, both band blocks into one of the larger degree; read from storage and
         returned in the compute dtype, `shfit.fields`), or None unless the values are
         plain SH vectors ``(K,)``."""
-        light_sh = jnp.asarray(light_sh)
-        if self.value_shape != (light_sh.shape[0],):
-            return None
-        dt = self._compute_dtype
-        fold = lambda a, l: jnp.einsum("...k,kc->...c", read(a, dt), l.astype(dt))  # noqa: E731
-        bg = dataclasses.replace(self.background, coeffs=fold(self.background.coeffs, light_sh),
-                                 value_shape=(3,))
-        r1 = self.coeffs.shape[-1]
-        c = fold(self.coeffs, light_sh[:r1])
-        if self.coeffs_hi is not None:
-            m = num_terms(self.degree)
-            hi = fold(self.coeffs_hi, light_sh[r1:])
-            pad = lambda a: jnp.pad(a, ((0, 0), (0, m - a.shape[1]), (0, 0)))  # noqa: E731
-            c = pad(c) + pad(hi)
-        return dataclasses.replace(self, coeffs=c, background=bg, value_shape=(3,),
-                                   coeffs_hi=None, degrees=None)
+        return fold_cells_light(self, light_sh)
 
 
 def _map_chunks(fn, points, chunk):
