@@ -265,23 +265,9 @@ class Exact(TransferField):
         return "exact_sh"
 
 
-class DenseGrid(TransferField):
-    """A cell-centred grid of SH vectors over a box, trilinearly interpolated (the
-    paper's baseline). ``values`` ``(gx, gy, gz, K)``; zero outside the box (no light
-    is gathered outside the medium's box anyway)."""
-
-    values: Float[Array, "gx gy gz K"]
-    bbox_min: Float[Array, "3"]
-    bbox_max: Float[Array, "3"]
-    _stored: ClassVar[tuple[str, ...]] = ("values",)
-
-    def __check_init__(self):
-        if self.values.ndim != 4:
-            raise ValueError(
-                f"DenseGrid(values=...) must be (gx, gy, gz, K); got {self.values.shape}")
-        K = self.values.shape[-1]
-        if int(round(np.sqrt(K))) ** 2 != K:
-            raise ValueError(f"DenseGrid values' last axis must be a square (L*L); got {K}")
+class _TrilinearGrid(TransferField):
+    """What `DenseGrid` and `FoldedGrid` share: ``values`` ``(gx, gy, gz, C)`` over the
+    box ``bbox_min``..``bbox_max``, trilinearly interpolated, zero outside it."""
 
     def eval(self, points):
         """Trilinear lookup in `compute_dtype`: the eight corners are gathered in the
@@ -298,6 +284,25 @@ class DenseGrid(TransferField):
     @property
     def storage_bytes(self) -> int:
         return int(self.values.size * self.values.dtype.itemsize)
+
+
+class DenseGrid(_TrilinearGrid):
+    """A cell-centred grid of SH vectors over a box, trilinearly interpolated (the
+    paper's baseline). ``values`` ``(gx, gy, gz, K)``; zero outside the box (no light
+    is gathered outside the medium's box anyway)."""
+
+    values: Float[Array, "gx gy gz K"]
+    bbox_min: Float[Array, "3"]
+    bbox_max: Float[Array, "3"]
+    _stored: ClassVar[tuple[str, ...]] = ("values",)
+
+    def __check_init__(self):
+        if self.values.ndim != 4:
+            raise ValueError(
+                f"DenseGrid(values=...) must be (gx, gy, gz, K); got {self.values.shape}")
+        K = self.values.shape[-1]
+        if int(round(np.sqrt(K))) ** 2 != K:
+            raise ValueError(f"DenseGrid values' last axis must be a square (L*L); got {K}")
 
     @property
     def bands(self) -> int:
@@ -316,7 +321,7 @@ class DenseGrid(TransferField):
         return FoldedGrid(v, self.bbox_min, self.bbox_max, self.bands)
 
 
-class FoldedGrid(TransferField):
+class FoldedGrid(_TrilinearGrid):
     """A `DenseGrid` with a light folded in (`DenseGrid.fold_light`): RGB ``values``
     ``(gx, gy, gz, 3)``, trilinearly interpolated, zero outside the box; ``bands`` is
     that of the grid it came from."""
@@ -332,21 +337,6 @@ class FoldedGrid(TransferField):
             raise ValueError(
                 f"FoldedGrid(values=...) must be (gx, gy, gz, 3); got {self.values.shape}")
 
-    def eval(self, points):
-        """Trilinear lookup in `compute_dtype`: the eight corners are gathered in the
-        storage dtype and weighted in the points' (float32: cast on read)."""
-        points = jnp.asarray(points, compute_dtype(self.values.dtype))
-        return trilinear(self.values, self.bbox_min.astype(points.dtype),
-                         self.bbox_max.astype(points.dtype), points)
-
-    @property
-    def float16_amplification(self) -> float:
-        """1: trilinear weights are convex."""
-        return 1.0
-
-    @property
-    def storage_bytes(self) -> int:
-        return int(self.values.size * self.values.dtype.itemsize)
 
     @property
     def bands(self) -> int:
