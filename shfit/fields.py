@@ -337,7 +337,6 @@ class FoldedGrid(_TrilinearGrid):
             raise ValueError(
                 f"FoldedGrid(values=...) must be (gx, gy, gz, 3); got {self.values.shape}")
 
-
     @property
     def bands(self) -> int:
         return self.n_bands
