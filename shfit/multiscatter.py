@@ -49,15 +49,21 @@ negative forward peak would make ``p`` negative, so ``f = max(g, 0) = 0``: bounc
 validated against Mitsuba).
 
 **The sweep** (`bounce`). For each direction of a sphere rule (the dense grid's
-directions and weights), the inner integral ``I(x) = ∫_0^Δ e^{-τ(s)} S(x + sω) ds +
-e^{-τ(Δ)} I(x + Δω)`` is swept over the grid's node slices along the direction's
-dominant axis, from the exit side, exactly as the dense transfer's optical-depth
-sweep (`shfit.dense`): ``τ(Δ)`` by the same midpoint substeps through the density, the
-landing point ``x + Δω`` bilinear in the next slice (for ``I`` and for the source
-``S = σ_s t^{(n)}/(4π)`` alike), and the segment's source taken linear between its two
-ends and integrated exactly against the exponential (short characteristics). The
-interpolation diffuses ``I`` across the direction by ``O(h)`` over the sweep, as the
-dense transfer does.
+directions and weights), the inner integral ``I(x) = ∫_0^Δ e^{-τ(s)} σ_s t^{(n)}(x + sω)
+/(4π) ds + e^{-τ(Δ)} I(x + Δω)`` is swept over the grid's node slices along the
+direction's dominant axis, from the exit side, exactly as the dense transfer's
+optical-depth sweep (`shfit.dense`): ``τ(Δ)`` by the same midpoint substeps through the
+density, the landing point ``x + Δω`` bilinear in the next slice (for ``I`` and for
+``t^{(n)}`` alike). Over the segment the transfer ``t^{(n)}`` is taken linear in the
+*optical depth* between its two ends (linear-in-τ short characteristics): with
+``σ_s ds = α dτ`` the segment's source integral is exactly ``α/(4π) (t_0 (1 - e^{-τ(Δ)})
++ (t_1 - t_0) ∫_0^{τ(Δ)} e^{-τ} τ/τ(Δ) dτ)``. In an optically thick cloud the first
+bounce's source ``σ_s t^{(1)}`` lives in a skin thinner than a cell (a node outside
+the cloud has ``σ_s = 0``, one inside ``t^{(1)} ≈ 0``), which a source sampled at the
+nodes and taken linear in distance misses; taken linear in ``τ``, ``t`` changes only
+where the medium is and the skin's ``∫ σ_s e^{-τ} ds`` is exact. The interpolation
+diffuses ``I`` across the direction by ``O(h)`` over the sweep, as the dense transfer
+does.
 
 Scalar albedo only (an RGB albedo would make every bounce's transfer a ``(K, 3)``
 matrix per node).
@@ -71,17 +77,24 @@ from that of 8 by 20% (N = 1, single scattering), 11%, 6.7%, 4.0%, 2.4%, 1.3%, 0
 a run pays two dense sweeps (``t`` and ``t*``) before the bounces and one more render
 pass (the diffuse part's isotropic one).
 
-Against Mitsuba 3 ``volpath`` (``max_depth = N + 1``, 16 seeds x 256 spp, its noise
-below 0.1% of the image; 16^3 volumes on a 16^3 grid of 64 directions, 16^2 pixels,
-albedo 0.99, sky and direct sun; the summed difference over the covered pixels, as a
-fraction of our bounces' light and of the image). Isotropic, N = 8 (the grid's own
-error): Gaussian blob -1.6% (-0.3% of the image), sphere_cloud -4.8% (-1.6%), Disney
-cloud -6.7% (-2.1%). HG g = 0.6 by the similarity relation, N = 8: -14.1% (-2.3%),
-+5.4% (+2.3%), +0.4% (-0.07%); N = 2: +35% (+5.0%), +51% (+18%), +51% (+16%). At
-small N the approximation is too bright because N counts the reduced medium's
-isotropic events (the forward part and the reduced legs carry paths of more true
-events than ``max_depth`` allows); by N = 8 that is gone and what remains is the
-similarity relation's own error.
+Against Mitsuba 3 ``volpath`` (``max_depth = N + 1``, 16 seeds x 256 spp,
+`experiments/mitsuba_allowances.py`; 16^3 volumes on a 16^3 grid of 64 directions, 16^2
+pixels, albedo 0.99, sky and direct sun; the summed difference over the covered pixels
+as a fraction of our bounces' light, Mitsuba's standard error 0.2-0.4% of it).
+Isotropic: N = 2 Gaussian blob -0.8%, sphere_cloud -3.6%, Disney cloud -4.2%; N = 8
+-2.2%, -4.1%, -3.0%. With the source ``σ_s t`` sampled at the nodes and taken linear in
+distance (the sweep before) the clouds' N = 2 was -44% and -21%, converging at first
+order (-25% at 24^3, -16% at 32^3); with ``τ``-linear transfer the sphere_cloud's N = 2
+(16 x 16 spp) is -7.3% / -7.7% / -7.3% at 16^3 / 24^3 / 32^3: what remains does not
+shrink with the grid spacing. On the homogeneous ball (optically thin per cell,
+tests/test_multiscatter.py) the ``τ``-linear form is 2 points worse than the
+distance-linear one at 16^3 (max 7.3% against 4.9%), both converging (2.3% / 1.5% at
+32^3). HG g = 0.6 by the similarity relation, N = 8: -14.8% (blob), +4.1%
+(sphere_cloud), -0.5% (Disney cloud); N = 2: +35%, +53%, +51% (unchanged by the
+sweep's form: it is the approximation's). At small N the approximation is too bright
+because N counts the reduced medium's isotropic events (the forward part and the
+reduced legs carry paths of more true events than ``max_depth`` allows); by N = 8 that
+is gone and what remains is the similarity relation's own error.
 """
 
 from __future__ import annotations
@@ -100,7 +113,7 @@ from .phase import check_g
 from .sh import sphere_rule
 from .sun import SunGrid, SunTransmittance, sun_transmittance_grid
 from .visibility import DEFAULT_DIRECTIONS
-from .volume import Volume, default_step, flat_lookup, padded_flat, ray_box, sample_density
+from .volume import Volume, default_step, flat_lookup, padded_flat, ray_box
 
 __all__ = ["bounce", "Bounces", "SunFittedBounces", "bounces_transfer", "reduced_medium",
            "multiple_scattering", "scalar_albedo", "ms_fields", "ms_image"]
@@ -144,21 +157,23 @@ def _seg_weights(od):
     return a, b
 
 
-def _bounce_axis(volume, flat, res, axis, dirs, signs, w, src, step):
+def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha):
     """``Σ_d w_d I_d`` for the directions ``dirs (G, 3)`` of dominant axis ``axis``
-    (``src (gx, gy, gz, C)`` the source ``S`` at the nodes): ``(gx, gy, gz, C)``."""
+    (``trans (gx, gy, gz, C)`` the transfer ``t^{(n)}`` at the nodes, ``alpha`` the
+    albedo): ``(gx, gy, gz, C)``."""
     dt = dirs.dtype
     lo, hi = volume.bbox_min, volume.bbox_max
     cell = (hi - lo) / jnp.asarray(res, dt)
     perm = (axis,) + tuple(a for a in range(3) if a != axis)
     inv = tuple(int(i) for i in np.argsort(perm))
     ra, rb, rc = (res[a] for a in perm)
-    C = src.shape[-1]
+    C = trans.shape[-1]
     g = grid_points(volume, res).astype(dt).transpose(perm + (3,))
     st = ((g - lo) / volume.voxel_size - 0.5).reshape(-1, 3).T
     b_ax, c_ax = perm[1], perm[2]
-    S = src.transpose(perm + (3,))  # (ra, rb, rc, C)
+    S = trans.transpose(perm + (3,))  # (ra, rb, rc, C)
     pad = 2
+    scale = jnp.asarray(alpha / _FOUR_PI, dt)
 
     def one_dir(acc, xs):
         d, sign, wd = xs
@@ -174,14 +189,13 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, src, step):
 
         od = volume.sigma_scale * jax.lax.fori_loop(0, n_sub, sub, jnp.zeros(ra * rb * rc, dt))
         od = od.reshape(ra, rb, rc)
-        L = seg_len.reshape(ra, rb, rc)
         alive = (tf > delta).astype(dt)
         up = sign > 0
 
         def flip(a):
             return jnp.where(up, a[::-1], a)
 
-        od, L, alive, Sd = flip(od), flip(L), flip(alive), flip(S)
+        od, alive, Sd = flip(od), flip(alive), flip(S)
         ob = delta * d[b_ax] / cell[b_ax]
         oc = delta * d[c_ax] / cell[c_ax]
         ib, ic = jnp.floor(ob), jnp.floor(oc)
@@ -198,17 +212,19 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, src, step):
                     + fb * ((1 - fc) * sh(1, 0) + fc * sh(1, 1)))
 
         def slice_step(carry, xs):
-            prev_I, prev_S = carry
-            o, ln, al, s0 = xs
+            prev_I, prev_t = carry
+            o, al, t0 = xs
+            # the landing point's transfer; past the box exit, the node's own (constant)
+            t1 = jnp.where(al[..., None] > 0, bilinear(prev_t), t0)
+            # t linear in the optical depth along the segment, against σ_s e^{-τ} ds =
+            # α e^{-τ} dτ: α/(4π) (t0 ∫_0^o e^{-τ} dτ + (t1 - t0) ∫_0^o e^{-τ} τ/o dτ)
             a, b = _seg_weights(o)
-            # the landing point's source; past the box exit, the node's own (constant)
-            s1 = jnp.where(al[..., None] > 0, bilinear(prev_S), s0)
-            seg = ln[..., None] * (s0 * a[..., None] + (s1 - s0) * b[..., None])
+            seg = scale * o[..., None] * (t0 * a[..., None] + (t1 - t0) * b[..., None])
             I = seg + (al * jnp.exp(-o))[..., None] * bilinear(prev_I)
-            return (I, s0), I
+            return (I, t0), I
 
         zero = jnp.zeros((rb, rc, C), dt)
-        _, I = jax.lax.scan(slice_step, (zero, zero), (od, L, alive, Sd))
+        _, I = jax.lax.scan(slice_step, (zero, zero), (od, alive, Sd))
         return acc + wd * flip(I), None
 
     acc, _ = jax.lax.scan(one_dir, jnp.zeros((ra, rb, rc, C), dt), (dirs, signs, w))
@@ -216,14 +232,14 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, src, step):
 
 
 @functools.partial(jax.jit, static_argnames=("res", "groups"))
-def _bounce_jit(volume, src, dirs, weights, step, res, groups):
+def _bounce_jit(volume, trans, alpha, dirs, weights, step, res, groups):
     flat = padded_flat(volume.density)
-    out = jnp.zeros_like(src)
+    out = jnp.zeros_like(trans)
     for axis, idx in groups:
         idx = np.asarray(idx)
         d = dirs[idx]
         out = out + _bounce_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]),
-                                 weights[idx], src, jnp.asarray(step, dirs.dtype))
+                                 weights[idx], trans, jnp.asarray(step, dirs.dtype), alpha)
     return out
 
 
@@ -248,10 +264,8 @@ def bounce(volume: Volume, transfer: Float[Array, "gx gy gz C"], *,
     step = default_step(volume, step)
     dt = transfer.dtype
     dirs, w = sphere_rule(int(directions), rule, dt)
-    nodes = grid_points(volume, res).astype(dt)
-    sig_s = alpha * volume.sigma_scale * sample_density(volume, nodes)
-    src = sig_s[..., None] * transfer / _FOUR_PI
-    return _bounce_jit(volume, src, dirs, w, step, res, _groups(volume, res, dirs))
+    return _bounce_jit(volume, transfer, jnp.asarray(alpha, dt), dirs, w, step, res,
+                       _groups(volume, res, dirs))
 
 
 def reduced_medium(volume: Volume, phase_g: float) -> Volume:

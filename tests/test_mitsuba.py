@@ -17,8 +17,8 @@ Conventions, each pinned by one test (see shfit/mitsuba.py's docstring):
 - multiple scattering, ``max_depth = N + 1`` against our single scattering plus the
   dense grid's bounces 2..N: `test_multiple_scattering_agreement` (N = 2, 8; isotropic),
   `test_multiple_scattering_hg_agreement` (N = 2, 8; HG g = 0.6 by the similarity
-  relation) and `test_multiple_scattering_cloud_agreement` (N = 8 on the procedural
-  and the Disney cloud, g = 0 and 0.6), the last two at 16^3 with stated, measured
+  relation) and `test_multiple_scattering_cloud_agreement` (the procedural and the
+  Disney cloud: N = 2 and 8 at g = 0, N = 8 at g = 0.6), the last two at 16^3 with stated, measured
   allowances for the bounces (`BOUNCE_GRID_ALLOWANCE`, `SIMILARITY_ALLOWANCE`).
 
 **The agreement invariant** (`test_agreement`). Mitsuba renders ``SEEDS`` independent
@@ -317,15 +317,10 @@ def _dump(tmp_path, name, ours, mean):
     return out
 
 
-def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.0, 0.0),
-           **light):
-    """The agreement invariant (module docstring) of our reference against Mitsuba's
-    seeds on one scene (any square camera); ``light`` (``phase_g``, ``sun``) goes to both
-    renderers; ``extra(camera)`` adds to our image (the bounces 2..N of multiple
-    scattering), and Mitsuba renders with ``max_depth``. ``allowance``: ``(per pixel,
-    global)`` stated errors of the bounces as fractions of their light, added to the
-    per-pixel budget ``b`` and to the global budget (`BOUNCE_GRID_ALLOWANCE`,
-    `SIMILARITY_ALLOWANCE`)."""
+def _ours(vol, env, cam, extra=None, **light):
+    """Our image in Mitsuba's pixels (`SUPERSAMPLE` x `SUPERSAMPLE` sub-pixel means of
+    the reference, plus ``extra(camera)``): ``(ours, fine, bounce_light)``, the fine
+    image and the pixel means of ``extra`` alone."""
     s, size = SUPERSAMPLE, cam.width
     fine_cam = Camera(cam.origin, cam.target, fov=cam.fov, width=size * s, height=size * s)
     fine = np.asarray(render_reference(vol, env, fine_cam, directions=DIRECTIONS, **light),
@@ -335,10 +330,22 @@ def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.
         more = np.asarray(extra(fine_cam), np.float64)
         fine = fine + more
         bounce_light = more.reshape(size, s, size, s, 3).mean(axis=(1, 3))
-    ours = fine.reshape(size, s, size, s, 3).mean(axis=(1, 3))
+    return fine.reshape(size, s, size, s, 3).mean(axis=(1, 3)), fine, bounce_light
+
+
+def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.0, 0.0),
+           **light):
+    """The agreement invariant (module docstring) of our reference against Mitsuba's
+    seeds on one scene (any square camera); ``light`` (``phase_g``, ``sun``) goes to both
+    renderers; ``extra(camera)`` adds to our image (the bounces 2..N of multiple
+    scattering), and Mitsuba renders with ``max_depth``. ``allowance``: ``(per pixel,
+    global)`` stated errors of the bounces as fractions of their light, added to the
+    per-pixel budget ``b`` and to the global budget (`BOUNCE_GRID_ALLOWANCE`,
+    `SIMILARITY_ALLOWANCE`)."""
+    ours, fine, bounce_light = _ours(vol, env, cam, extra, **light)
     samples = sm.render_mitsuba_seeds(vol, env, cam, spp=SPP, seeds=range(SEEDS),
                                       variant=VARIANT, max_depth=max_depth, **light)
-    foot_abs, foot = _footprint_residual(fine, s)
+    foot_abs, foot = _footprint_residual(fine, SUPERSAMPLE)
     budget = (REF_REL_BIAS * np.abs(ours) + FOOTPRINT_FACTOR * foot_abs
               + allowance[0] * np.abs(bounce_light))
     a = sm.agreement(ours, samples, bias=budget, z_pass=Z_PASS,
@@ -484,27 +491,30 @@ MS_SMALL = 16
 MS_SMALL_DIRECTIONS = 64
 
 #: Allowances of the bounces as ``(per pixel, global)`` fractions of our bounces' light
-#: (`_agree`), measured once against long Mitsuba runs (16 seeds x 256 spp: its noise
-#: 0.04-0.09% of the summed image, 16x below these tests') on the 16^3 scenes of these
-#: tests (albedo 0.99, the sky and the direct sun, 64-direction bounce grid at the
-#: volume's own 16^3): *global* the summed difference over the covered pixels, *per
-#: pixel* the 97th percentile of what a pixel needs beyond 3 standard errors and
-#: `REF_REL_BIAS` (its bounce light floored at 5% of the mean). Each allowance is the
-#: largest figure over the scenes its tests run on, plus 25%.
+#: (`_agree`), measured against long Mitsuba runs by `experiments/mitsuba_allowances.py`
+#: (16 seeds x 256 spp: its noise 16x below these tests'; results in
+#: ``experiments/results/mitsuba_allowances.json``) on the 16^3 scenes of these tests
+#: (albedo 0.99, the sky and the direct sun, 64-direction bounce grid at the volume's
+#: own 16^3): *global* the summed difference over the covered pixels, *per pixel* the
+#: 97th percentile of the smallest allowance with which a pixel passes the z-test (its
+#: bounce light floored at 5% of the mean). Each allowance is the largest figure over
+#: the scenes and bounce counts its tests run on, plus 25%.
 #:
-#: The bounce grid's own error (g = 0, N = 8: the sweep's diffusion on a 16^3 grid):
-#: global -1.6% (blob), -4.8% (sphere_cloud), -6.7% (wdas_cloud); per pixel 0.099,
-#: 0.118, 0.043.
-BOUNCE_GRID_ALLOWANCE = (0.15, 0.084)
+#: The bounce grid's own error (g = 0; the sweep's diffusion on a 16^3 grid, the
+#: transfer linear in optical depth over a segment): global N = 2 -0.8% (blob), -3.6%
+#: (sphere_cloud), -4.2% (wdas_cloud); N = 8 -2.2%, -4.1%, -3.0%; per pixel 0 (every
+#: case passes 97% of its pixels on the reference's own budget). Before the sweep took
+#: the transfer linear in optical depth, N = 2 was -44% / -21% on the clouds.
+BOUNCE_GRID_ALLOWANCE = (0.0, 0.053)
 #: The similarity relation (`shfit.multiscatter`: HG bounces 2..N in the reduced medium,
-#: the forward part shaded with HG), g = 0.6, grid error included. N = 8: global -14.1%
-#: (blob), +5.4% (sphere_cloud), +0.4% (wdas_cloud); per pixel 0.142, 0.303, 0.125.
-#: N = 2 (the blob only): +34.6%, per pixel 0.463; N counts the reduced medium's
+#: the forward part shaded with HG), g = 0.6, grid error included. N = 8: global -14.8%
+#: (blob), +4.1% (sphere_cloud), -0.5% (wdas_cloud); per pixel 0.040, 0.089, 0.024.
+#: N = 2 (the blob only): +34.8%, per pixel 0.128; N counts the reduced medium's
 #: isotropic events, so at N = 2 our bounces hold paths of more true events than
-#: Mitsuba's ``max_depth = 3`` (on sphere_cloud and wdas_cloud +51% at N = 2, measured,
-#: not tested). Sensitivity: leaving the bounces out is -65% (N = 2, blob) and -95% to
-#: -114% (N = 8) of our bounce light in the global check.
-SIMILARITY_ALLOWANCE = {2: (0.58, 0.44), 8: (0.38, 0.18)}
+#: Mitsuba's ``max_depth = 3`` (on sphere_cloud and wdas_cloud +53% / +51% at N = 2,
+#: measured, not tested). Sensitivity: leaving the bounces out is -65% (N = 2, blob) and
+#: -96% to -115% (N = 8) of our bounce light in the global check.
+SIMILARITY_ALLOWANCE = {2: (0.16, 0.435), 8: (0.11, 0.185)}
 
 
 def _ms_extra(vol, env, sun, bounces, g):
@@ -564,19 +574,15 @@ def test_multiple_scattering_hg_agreement(bounces, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scene", ["sphere_cloud", "wdas_cloud"])
-@pytest.mark.parametrize("g", [0.0, 0.6])
-def test_multiple_scattering_cloud_agreement(scene, g, tmp_path):
-    """Eight bounces (``max_depth = 9``) at albedo 0.99 on the procedural cloud and the
-    Disney cloud downsampled to 16^3 (skipped without ``../shared/data``), isotropic
-    (with `BOUNCE_GRID_ALLOWANCE`) and HG g = 0.6 (with `SIMILARITY_ALLOWANCE`), the sky
-    and a direct sun.
+@pytest.mark.parametrize(("g", "bounces"), [(0.0, 2), (0.0, 8), (0.6, 8)])
+def test_multiple_scattering_cloud_agreement(scene, g, bounces, tmp_path):
+    """Two and eight bounces (``max_depth = N + 1``) at albedo 0.99 on the procedural
+    cloud and the Disney cloud downsampled to 16^3 (skipped without ``../shared/data``),
+    isotropic (with `BOUNCE_GRID_ALLOWANCE`) and, at N = 8, HG g = 0.6 (with
+    `SIMILARITY_ALLOWANCE`), the sky and a direct sun.
 
-    Not tested, because they do not agree (measured, 16 seeds x 64 spp): N = 2 on these
-    clouds. At g = 0 our bounce light is -44% (procedural) and -21% (Disney) off
-    Mitsuba's ``max_depth = 3`` on the 16^3 grid, converging with the grid at about first
-    order on the procedural cloud (-44%, -25%, -16% at 16^3, 24^3, 32^3: the sweep's
-    node-sampled source and its O(h) diffusion); at N = 8 the same grids are -4% / -7%
-    (partly compensating errors across bounces). At g = 0.6 the similarity relation's
-    N = 2 is +51% while leaving the bounces out is -49%, so no check there could tell
-    the bounces from none."""
-    _ms_agree(scene, g, 8, tmp_path)
+    Not tested, because they do not agree: N = 2 at g = 0.6 on these clouds. The
+    similarity relation's bounce light is +53% (procedural) and +51% (Disney) off
+    Mitsuba's ``max_depth = 3`` (`experiments/mitsuba_allowances.py`), while leaving the
+    bounces out is -47% / -49%, so no check there could tell the bounces from none."""
+    _ms_agree(scene, g, bounces, tmp_path)

@@ -212,10 +212,15 @@ def _radial_solve(R, sigma, albedo, radii, bounces, n_mu=48, n_s=400, n_r=200):
 #: The ball's bounces against the radial solve: interior nodes (radius <= R - 2 voxels,
 #: away from the voxelised, trilinear edge), relative to the largest value of each bounce.
 #: The sweep's diffusion and the staircase ball (its volume is the voxels', the solve's
-#: the sphere's) give measured max 4.9e-2, 4.3e-2, 2.5e-2 for bounces 2, 3, 4 (mean
-#: +4.1%, +2.5%, +0.8%; 32 directions, 16^3 grid). The same grid with albedo 0.7 instead
-#: of 0.8 is off by 11%, 23%, 32%.
-BALL_TOL = 7e-2
+#: the sphere's) give measured max 7.3e-2, 5.8e-2, 2.6e-2 for bounces 2, 3, 4 (mean
+#: +6.8%, +4.0%, +0.1%; 32 directions, 16^3 grid; 2.3e-2, 1.7e-2, 1.0e-2 at 32^3). The
+#: transfer taken linear in optical depth over a segment (`shfit.multiscatter`, the sweep)
+#: overestimates at the ball's partly filled edge voxels; the source ``σ_s t`` taken
+#: linear in distance measured 4.9e-2, 4.3e-2, 2.5e-2 here but misses the sub-cell skin
+#: of optically thick clouds (tests/test_mitsuba.py: -44% against -7% of the bounce light
+#: at N = 2). The tolerance is the largest measured error plus 25%. Sensitivity: this grid (albedo
+#: 0.8) against the radial solve at albedo 0.7 is off by 23%, 37%, 53%.
+BALL_TOL = 9e-2
 
 
 def test_homogeneous_ball_bounces_match_radial_solve():

@@ -1,0 +1,119 @@
+"""Where the multiple-scattering tests' allowances come from: our exact single scattering
+plus the dense grid's bounces 2..N against long Mitsuba 3 runs (issue 14).
+
+Run:  python experiments/mitsuba_allowances.py [--quick] [--spp 256] [--seeds 16]
+Out:  experiments/results/mitsuba_allowances.json (``--quick``: ``_quick.json``) and a
+      printed table.
+
+For every case of ``tests/test_mitsuba.py``'s multiple-scattering tests (the 16^3
+Gaussian blob, procedural cloud and Disney cloud at albedo 0.99 under the sky and a
+direct sun, HG g = 0 and 0.6, N = 2 and 8 bounces; the Disney cloud is skipped without
+``../shared/data``) it renders our image the way the tests do (`test_mitsuba._ours`: the
+reference plus `test_mitsuba._ms_extra`'s bounces on the volume's own 16^3 grid, 64
+directions) and ``volpath`` with ``max_depth = N + 1`` at ``--seeds`` x ``--spp``
+(Mitsuba's noise then 16x below the tests' 16 x 16), and reports, over the pixels the
+medium covers:
+
+- ``global``: the summed difference, ours minus Mitsuba, as a fraction of our bounces'
+  light (the tests' global allowance is the largest ``|global|`` over the scenes a test
+  runs on, plus 25%); ``global_se`` its standard error in the same unit;
+- ``per_pixel``: the 97th percentile over pixel-channels of the smallest allowance ``a``
+  with which the pixel passes the tests' z-test ``|diff| <= Z_PASS sqrt(se^2 + (b_0 +
+  a B)^2)``: ``b_0`` the reference's own budget (`REF_REL_BIAS` and the footprint term),
+  ``B`` the pixel's bounce light floored at 5% of its mean over the covered pixels;
+- ``sensitivity``: the global difference with the bounces left out, in the same unit.
+
+``--quick``: the blob only, 16 x 64 spp.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "tests"))
+
+import _common as C  # noqa: E402
+import numpy as np  # noqa: E402
+
+#: The tests' per-pixel pass fraction and the floor of a pixel's bounce light.
+PASS_QUANTILE = 97.0
+BOUNCE_FLOOR = 0.05
+
+
+def measure(tm, scene: str, g: float, bounces: int, seeds: int, spp: int) -> dict:
+    from shfit import mitsuba as sm
+    from shfit.sun import Sun
+
+    vol = tm.MS_SCENES[scene]()
+    env, sun = tm._sky(sun=False), Sun(tm.SUN_DIR, tm.SUN_IRRADIANCE)
+    cam = tm._camera(tm.MS_SMALL)
+    t0 = time.perf_counter()
+    ours, fine, bl = tm._ours(vol, env, cam, tm._ms_extra(vol, env, sun, bounces, g),
+                              phase_g=g, sun=sun)
+    t1 = time.perf_counter()
+    s = np.asarray(sm.render_mitsuba_seeds(vol, env, cam, spp=spp, seeds=range(seeds),
+                                           variant=tm.VARIANT, max_depth=bounces + 1,
+                                           phase_g=g, sun=sun), np.float64)
+    t2 = time.perf_counter()
+    mean, se = s.mean(0), s.std(0, ddof=1) / np.sqrt(s.shape[0])
+    foot_abs, _ = tm._footprint_residual(fine, tm.SUPERSAMPLE)
+    _, d = cam.rays()
+    covered = np.abs(ours - np.asarray(env.radiance(d))) > 1e-3 * np.mean(ours)
+    diff = ours - mean
+    total_bl = float(np.sum(np.abs(bl[covered])))
+    B = np.maximum(np.abs(bl), BOUNCE_FLOOR * float(np.mean(np.abs(bl[covered]))))
+    b0 = tm.REF_REL_BIAS * np.abs(ours) + tm.FOOTPRINT_FACTOR * foot_abs
+    need = np.sqrt(np.maximum((diff / tm.Z_PASS) ** 2 - se**2, 0.0))
+    a = np.maximum(need - b0, 0.0) / B
+    return {
+        "scene": scene, "g": g, "bounces": bounces, "seeds": seeds, "spp": spp,
+        "global": float(np.sum(diff[covered])) / total_bl,
+        "global_se": float(np.sqrt(np.sum(se[covered] ** 2))) / total_bl,
+        "per_pixel": float(np.percentile(a[covered], PASS_QUANTILE)),
+        "sensitivity": float(np.sum((diff - bl)[covered])) / total_bl,
+        "of_image": float(np.sum(diff[covered])) / float(np.sum(ours[covered])),
+        "ours_s": t1 - t0, "mitsuba_s": t2 - t1,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--spp", type=int, default=None)
+    ap.add_argument("--seeds", type=int, default=16)
+    args = ap.parse_args(argv)
+    import test_mitsuba as tm
+
+    facts = C.machine_facts()
+    spp = args.spp or (64 if args.quick else 256)
+    scenes = ["gaussian_blob"] if args.quick else list(tm.MS_SCENES)
+    rows = []
+    for scene in scenes:
+        try:
+            tm.MS_SCENES[scene]()
+        except BaseException as e:  # the Disney cloud skips (pytest.skip) without data
+            C.log(f"{scene}: skipped ({type(e).__name__}: {e})")
+            continue
+        for g in (0.0, 0.6):
+            for n in (2, 8):
+                r = measure(tm, scene, g, n, args.seeds, spp)
+                rows.append(r)
+                C.log(f"{scene:14s} g={g:<4} N={n}: global {r['global']:+.4f} "
+                      f"(se {r['global_se']:.4f}), per pixel {r['per_pixel']:.3f}, "
+                      f"bounces left out {r['sensitivity']:+.3f}  "
+                      f"[{r['ours_s']:.0f} s + Mitsuba {r['mitsuba_s']:.0f} s]")
+    out = {"machine": C.finish_facts(facts), "pass_quantile": PASS_QUANTILE,
+           "bounce_floor": BOUNCE_FLOOR, "rows": rows}
+    path = C.results_path("mitsuba_allowances", args.quick)
+    C.write_json(path, out)
+    C.log(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
