@@ -1,8 +1,14 @@
 """Sample refinement objective: FLIP at equal sample count for ``[sampling] refine``
 none / probes / image (issue 15 item 3).
 
-    python experiments/bench_refine.py --quick   # 32^3 default scene, 48^2, 200 samples, 5 LM steps
-    python experiments/bench_refine.py           # the same with 10 LM steps
+    python experiments/bench_refine.py --quick   # 32^3 default scene, 32^2, 100 samples,
+                                                 # 32 directions, 250 probes, 5 LM steps
+    python experiments/bench_refine.py           # 48^2, 200 samples, 64 directions,
+                                                 # 500 probes, 10 LM steps
+
+The quick run is a smoke run of every arm, not a result: LM's Jacobian is 3n JVPs of a
+march of all n samples (about n^2 x directions a step), so 100 samples at 32 directions
+cost about an eighth of the full run's per step.
 
 The default config (``configs/default.toml``: sphere cloud, sky and direct sun, g = 0.6)
 at a small size, the global cubic (``[fit] model = "global"``, degree 3), placed by
@@ -38,11 +44,12 @@ def main():
     args = ap.parse_args()
     q = args.quick
     # the full run is small too: LM's Jacobian is 3n forward-mode marches per step
-    size = dict(res=32, count=200, steps=5, dirs=64, probes=500) if q else \
-        dict(res=32, count=200, steps=10, dirs=64, probes=500)
+    size = dict(res=32, count=100, steps=5, dirs=32, probes=250, width=32) if q else \
+        dict(res=32, count=200, steps=10, dirs=64, probes=500, width=48)
     if args.steps:
         size["steps"] = args.steps
-    base = [f"scene.resolution={size['res']}", "camera.width=48", "camera.height=48",
+    base = [f"scene.resolution={size['res']}", f"camera.width={size['width']}",
+            f"camera.height={size['width']}",
             f"sampling.count={size['count']}", "fit.model=\"global\"", "fit.degree=3",
             f"visibility.directions={size['dirs']}", f"probes.count={size['probes']}",
             f"sampling.refine_steps={size['steps']}"]
