@@ -37,7 +37,8 @@ degrees off, and under 1% noise; the held-out view relit with the recovered sky 
     python experiments/bench_inverse.py            # full: 41 min at load 20 -> 11
                                                    # (2 cores; the memory part's four
                                                    # 32^3 compiles: 13 min of it)
-    python experiments/bench_inverse.py --quick    # smoke: ~3 min, *_quick.json
+    python experiments/bench_inverse.py --quick    # smoke (16^3, 2 views, 4 iterations):
+                                                   # *_quick.json
 """
 
 from __future__ import annotations
@@ -418,7 +419,9 @@ def main():
     args = ap.parse_args()
     q = args.quick
     args.resolution = 16 if q else 32
-    args.views = 3 if q else 4
+    # quick: 2 views (the compile of the gradient step, by far the quick run's largest
+    # cost, grows with the views it unrolls; 2 still has 1 and N views in the memory part)
+    args.views = 2 if q else 4
     args.width = 16 if q else 32
     args.iterations = 4 if q else 30
     args.spp = 2 if q else 8
