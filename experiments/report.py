@@ -704,7 +704,8 @@ def block_render(_name) -> list[str]:
 
 
 def block_speed_error(name) -> list[str]:
-    key = "bench_speed_error" + ("_wdas" if name.endswith("wdas") else "")
+    key = "bench_speed_error" + next((f"_{c}" for c in ("wdas", "smoke") if name.endswith(c)),
+                                     "")
     path, d = result(key)
     if d is None:
         return missing(key)
@@ -812,9 +813,57 @@ def block_provenance(_name) -> list[str]:
             "commit)."]
 
 
+# --------------------------------------------------------------------------------------
+# bench_bounces
+
+
+#: The bounce counts the bounces block shows (those a run measured among them).
+BOUNCE_COLUMNS = (1, 2, 3, 4, 8, 16)
+
+
+def block_bounces(name) -> list[str]:
+    """Per cloud and g: the truncation error of N bounces against the converged image,
+    the fields' own error, the bounces a cloud needs, and what a bounce costs."""
+    path, d = result("bench_bounces")
+    if d is None:
+        return missing("bench_bounces")
+    clouds = [c for c in d.get("clouds", []) if "rows" in c]
+    if not clouds:
+        return ["(no cloud measured in `experiments/results/bench_bounces.json`.)"]
+    ns = [n for n in BOUNCE_COLUMNS if any(r["N"] == n for c in clouds for r in c["rows"])]
+    head = (["cloud", "g"] + [f"N = {n}" for n in ns]
+            + ["dense / local own FLIP", "N needed (dense / global / local)",
+               "one bounce s", "grid vs 2x grid FLIP"])
+    rows = []
+    for c in clouds:
+        by_n = {r["N"]: r for r in c["rows"]}
+        own, need = c.get("own_error", {}), c.get("bounces_needed", {})
+        rg = c.get("reference_grid") or {}
+        vs = (rg.get("methods_grid_vs_reference_grid") or {}).get("flip")
+        rows.append([
+            f"{c['scene']} ({'x'.join(map(str, c['shape']))}, grid "
+            f"{'x'.join(map(str, c['grid']))})", f"{c['phase_g']:g}",
+            *[fnum(by_n[n]["truncation"]["flip"], ".4f") if n in by_n else "-" for n in ns],
+            " / ".join(fnum(own.get(m, {}).get("flip"), ".4f") for m in ("dense", "local")),
+            " / ".join(fnum(need.get(m, {}).get("flip"), "d", "> " + str(max(by_n)))
+                       for m in ("dense", "global", "local")),
+            fnum(c["bounce"]["bounce_s"], ".2f"),
+            fnum(vs, ".4f") + (f" (N = {rg['bounces']})" if vs is not None else "")])
+    m = d.get("machine", {})
+    return [f"HDR-FLIP of exact single scattering plus bounces 2..N against the converged "
+            f"image (bench_bounces: albedo {d.get('albedo')}, sky and direct sun, "
+            f"{clouds[0]['size'][0]}x{clouds[0]['size'][1]}); a field's own error is its "
+            "single scattering against the reference's; *N needed*: the smallest N whose "
+            "truncation FLIP is below the field's own:", "",
+            *table(head, rows, "ll" + "r" * (len(head) - 2)), "",
+            f"Source: `{path.relative_to(ROOT)}`; {m.get('cpus', '?')}-core CPU, "
+            f"{m.get('dtype', '?')}; each cloud's commit and load in its own `machine`."]
+
+
 #: The results the blocks read (the provenance table lists them in this order).
 SOURCES = ("bench_paper", "bench_vs_mitsuba", "bench_render", "bench_speed_error",
-           "bench_speed_error_wdas", "default_metrics")
+           "bench_speed_error_wdas", "bench_speed_error_smoke", "bench_bounces",
+           "default_metrics")
 
 #: Block name -> (generator, the results it reads).
 BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
@@ -827,6 +876,8 @@ BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
     "render": (block_render, ("bench_render",)),
     "speed_error": (block_speed_error, ("bench_speed_error",)),
     "speed_error_wdas": (block_speed_error, ("bench_speed_error_wdas",)),
+    "speed_error_smoke": (block_speed_error, ("bench_speed_error_smoke",)),
+    "bounces": (block_bounces, ("bench_bounces",)),
     "provenance": (block_provenance, SOURCES),
 }
 
