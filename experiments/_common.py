@@ -143,9 +143,20 @@ def finish_facts(facts: dict) -> dict:
 # Result files
 
 
+def device_tag() -> str:
+    """``""`` on the CPU; on an accelerator ``_<device kind>`` (``_nvidia_h100_80gb_hbm3``:
+    letters, digits and ``_``), so a GPU's results never overwrite the CPU's."""
+    if jax.default_backend() == "cpu":
+        return ""
+    kind = getattr(jax.devices()[0], "device_kind", jax.default_backend())
+    return "_" + "".join(c if c.isalnum() else "_" for c in str(kind).lower()).strip("_")
+
+
 def results_path(name: str, quick: bool, suffix: str = ".json") -> Path:
-    """Where a script's results go: ``<name>_quick`` for a smoke run (git-ignored)."""
-    return RESULTS / f"{name}{'_quick' if quick else ''}{suffix}"
+    """Where a script's results go: ``<name>_quick`` for a smoke run (git-ignored), with
+    `device_tag` appended on an accelerator (issue 13: a GPU's results are separate
+    files, named by device)."""
+    return RESULTS / f"{name}{device_tag()}{'_quick' if quick else ''}{suffix}"
 
 
 def write_json(path, obj) -> None:
