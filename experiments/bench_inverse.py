@@ -26,7 +26,7 @@ the recovered density's relative L2 error and mass against the truth, and, with 
 common evaluator (our reference renderer), the image error of each recovered density
 on the fitting views and on a held-out view.
 
-Memory. The density fit's gradient step at 32^3 (both modes), 1 and N views, with and
+Memory. The density fit's gradient step at 32^3 (both modes), 1 and N views (quick: N), with and
 without ``jax.checkpoint`` per view: XLA's compiled memory analysis and the peak RSS
 growth of one step.
 
@@ -419,8 +419,8 @@ def main():
     args = ap.parse_args()
     q = args.quick
     args.resolution = 16 if q else 32
-    # quick: 2 views (the compile of the gradient step, by far the quick run's largest
-    # cost, grows with the views it unrolls; 2 still has 1 and N views in the memory part)
+    # quick: 2 views (the compile of the gradient step, the quick run's largest cost,
+    # grows with the views it unrolls)
     args.views = 2 if q else 4
     args.width = 16 if q else 32
     args.iterations = 4 if q else 30
@@ -430,8 +430,10 @@ def main():
     args.init_density = 0.02
     args.sigma_scale = 4.0
     args.transfer_directions = 16 if q else 32
-    # Compiled memory of the gradient step: 1 and N views, with and without checkpoint.
-    args.memory_views = (1, args.views)
+    # Compiled memory of the gradient step: 1 and N views, with and without checkpoint
+    # (quick: N views only, each of its four compiles being a third to half of the quick
+    # run's compile time; both checkpoint modes and the RSS step still run).
+    args.memory_views = (args.views,) if q else (1, args.views)
     facts = machine_facts()
     rng = np.random.default_rng(15)
     env = L.sky(**SKY, height=64, width=128)
