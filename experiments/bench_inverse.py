@@ -26,9 +26,9 @@ the recovered density's relative L2 error and mass against the truth, and, with 
 common evaluator (our reference renderer), the image error of each recovered density
 on the fitting views and on a held-out view.
 
-Memory. The density fit's gradient step at 32^3 (both modes), 1 and N views (quick: N), with and
-without ``jax.checkpoint`` per view: XLA's compiled memory analysis and the peak RSS
-growth of one step.
+Memory. The density fit's gradient step at 32^3 (both modes), 1 and N views (quick: N
+only), with and without ``jax.checkpoint`` per view: XLA's compiled memory analysis and
+the peak RSS growth of one step.
 
 Sun. A direct sun's direction and strength from the fitting view's reference render
 (`fit_light(..., fit_sun_dir=True)`): from the coarse scan's guess, from a guess 20
