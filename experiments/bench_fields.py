@@ -6,9 +6,13 @@ in float32 and float16 storage.
 
     python experiments/bench_fields.py            # default scene + Disney cloud (~10+ min)
     python experiments/bench_fields.py --quick    # default scene at 32^3, small (< 3 min)
+    python experiments/bench_fields.py --render-floor [--label after]   # Tucker renders only
 
 Writes ``experiments/results/bench_fields.json`` and ``.md`` (``--quick``:
-``bench_fields_quick.*``, git-ignored).
+``bench_fields_quick.*``, git-ignored). ``--render-floor`` times only the Tucker fields'
+renders against the bare march (`Bench.render_floor`, also part of a full run) and merges
+them under ``--label`` into ``bench_fields_render_floor.json`` / ``.md`` with the shfit it
+imported (run it with ``PYTHONPATH`` at a worktree of an older commit for a before/after).
 
 Every image (error and timing) is rendered at the same size (96^2, quick 48^2) with the
 config's camera, light, sun and phase; at small sizes a render's fixed costs (ray set-
@@ -40,8 +44,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
+import statistics
+import subprocess
 import time
+from pathlib import Path
 
+import jax
 import numpy as np
 from _common import (
     REPEATS,
@@ -51,6 +61,7 @@ from _common import (
     fmt_bytes,
     fnum,
     image_error,
+    interleaved,
     log,
     machine_facts,
     results_path,
@@ -60,12 +71,15 @@ from _common import (
     write_text,
 )
 
+import shfit
 from shfit import fit, render
 from shfit.config import load_config
 from shfit.dense import dense_grid_sweep, grid_points
 from shfit.experiment import RunSetup
 from shfit.fields import DenseGrid, Exact
+from shfit.march import check_chunk, setup_rays
 from shfit.sampling import place_samples
+from shfit.shading import make_lit_shader
 from shfit.tucker import grid_shape, tucker_from_grid, tucker_from_samples
 from shfit.visibility import transfer_at
 from shfit.weights import (
@@ -83,6 +97,8 @@ NODE_WEIGHT_FLOOR = 1e-3
 #: The issue's targets.
 TARGETS = dict(flip_at=0.010, storage_ratio=20.0, flip_vs_floor=1.5, render_vs_bare=1.25,
                precompute_vs_dense=1.5)
+#: Interleaved rounds of the render floor (`Bench.render_floor`).
+FLOOR_REPEATS = 9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,27 +132,46 @@ QUICK = Plan(size=32, dense_nodes=(5, 8, 16), grid_nodes=16, ranks=((6, 6, 6, 4)
                         "render.reference_directions=128", "probes.count=500"))
 
 
+def _interleaved_cpu(fns: dict, repeats: int):
+    """`_common.interleaved` (wall seconds) that also records each call's process CPU
+    seconds (all threads): on a machine shared with other jobs the CPU time a call
+    spends varies far less than its wall time."""
+    first = interleaved(fns, 0)  # the compile calls
+    runs = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
+    out = {}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            out[k] = fn()
+            jax.block_until_ready(out[k])
+            cpu[k].append(time.process_time() - c0)
+            runs[k].append(time.perf_counter() - t0)
+    return {k: dataclasses.replace(first[k], result=out[k], runs=tuple(runs[k]))
+            for k in fns}, cpu
+
+
 def _res(volume, longest):
     """Nodes per axis of a grid with ``longest`` on the box's long axis (cubic cells)."""
     return grid_shape(volume.bbox_min, volume.bbox_max, longest)
 
 
 class Bench:
-    def __init__(self, cfg, plan: Plan):
+    def __init__(self, cfg, plan: Plan, probes: bool = True):
         self.plan = plan
         cam = cfg.camera
         cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cam, width=plan.size,
                                                                   height=plan.size))
         self.cfg = cfg
-        self.setup = setup = RunSetup.from_config(cfg, probes=True)
+        self.setup = setup = RunSetup.from_config(cfg, probes=probes)
         self.volume = setup.volume
         self.box = (self.volume.bbox_min, self.volume.bbox_max)
         self.sun_field = None
         if setup.sun is not None:  # one sun grid over the voxels, shared by every method
             self.sun_field = render.default_sun_field(self.volume, None, setup.sun)
         self.rows: dict[str, dict] = {}
-        self.w_probe = np.asarray(point_weights(self.volume, setup.probes, "views",
-                                                camera=setup.camera, views=DEFAULT_VIEWS))
+        self.w_probe = None if not probes else np.asarray(point_weights(
+            self.volume, setup.probes, "views", camera=setup.camera, views=DEFAULT_VIEWS))
         self.cw = channel_weights("light", setup.light_sh)
         self.ref = None
 
@@ -216,6 +251,87 @@ class Bench:
                              source="grid", rank=list(rank), weighted=bool(kw),
                              storage_dtype=st, fit_s=t.median_s, grid_nodes=p.grid_nodes,
                              objective=[float(x) for x in np.asarray(t.result.objective)])
+
+    def sweep_grid(self):
+        """The swept ``grid_nodes`` grid alone (the render floor's, without the dense
+        front)."""
+        s = self.setup
+        res = _res(self.volume, self.plan.grid_nodes)
+        t = timed(lambda: dense_grid_sweep(self.volume, res, s.bands, **s.transfer_kw), 1)
+        self.grid, self.grid_s = t.result, t.median_s
+
+    def _march_only(self, field, kw):
+        """The fused march with ``field``'s shader built once outside the timed call
+        (`shfit.shading.make_lit_shader`: the light folded in): the per-sample cost on
+        top of the bare march, without `render_image`'s per-render work (the fold, the
+        traceability check, the background and compose)."""
+        s = self.setup
+        shader = make_lit_shader(field, s.light_sh, phase_g=kw["phase_g"], sun=kw["sun"],
+                                 sun_T=kw["sun_field"])
+        cam = s.camera
+        chunk = check_chunk("chunk", render.DEFAULT_RAY_CHUNK, cam.width * cam.height)
+
+        def go():
+            rays = setup_rays(self.volume, cam, s.render_step, s.occupancy, chunk)
+            return render._fused_all(self.volume, rays, s.render_step, chunk, shader, 3)[1]
+        return go
+
+    def render_floor(self, repeats: int = FLOOR_REPEATS) -> dict:
+        """Tucker renders (each rank of the plan, float16, HOSVD of the swept grid: the
+        render's cost does not depend on the fit) and the dense grid they factor, against
+        the bare march, their calls interleaved round by round at the error size; under
+        the config's light (phase and sun) and, where that has a phase or a sun, the
+        isotropic one with no sun (the light folded into the field once per render).
+        Each field also as ``(march only)`` (`_march_only`: its shader built once, outside
+        the timed call). ``ratio_rounds`` are each round's render / bare march; ``cpu_s``
+        the median process CPU seconds (`_interleaved_cpu`); ``max_rel_diff`` the image
+        against that of the decompressed grid (`shfit.fields.DenseGrid`)."""
+        s, p = self.setup, self.plan
+        fields = {f"dense@{p.grid_nodes}": DenseGrid(self.grid, *self.box)}
+        for rank in p.ranks:
+            fields[f"tucker@{'x'.join(map(str, rank))}/16"] = tucker_from_grid(
+                self.grid, self.box, rank, iterations=0, storage_dtype="float16")
+        lights = {"config": dict(phase_g=s.phase_g, sun=s.sun, sun_field=self.sun_field)}
+        if s.phase_g != 0.0 or s.sun is not None:
+            lights["isotropic"] = dict(phase_g=0.0, sun=None, sun_field=None)
+        out = {}
+        for lname, kw in lights.items():
+            def rend(f, kw=kw):
+                return render.render_image(self.volume, f, s.light_sh, s.camera,
+                                           background=s.env, **kw, **s.render_kw)
+            fns = {"bare_march": lambda: render.bare_march(self.volume, s.camera,
+                                                           step=s.render_step,
+                                                           occupancy=s.occupancy)}
+            fns.update({k: (lambda f=f: rend(f)) for k, f in fields.items()})
+            fns.update({f"{k} (march only)": self._march_only(f, kw) for k, f in fields.items()})
+            load0 = list(os.getloadavg())
+            times, cpu = _interleaved_cpu(fns, repeats)
+            load1 = list(os.getloadavg())
+            bare = times["bare_march"]
+            cb = statistics.median(cpu["bare_march"])
+            rows = {}
+            for k, t in times.items():
+                rr = [a / b for a, b in zip(t.runs, bare.runs, strict=True)]
+                c = statistics.median(cpu[k])
+                row = dict(t.record("render_s"), runs=list(t.runs),
+                           render_vs_bare=t.median_s / bare.median_s, ratio_rounds=rr,
+                           ratio_rounds_median=statistics.median(rr),
+                           ratio_rounds_min=min(rr), ratio_rounds_max=max(rr),
+                           cpu_s=c, cpu_runs=cpu[k], cpu_vs_bare=c / cb)
+                if k.startswith("tucker") and k in fields:
+                    f = fields[k]
+                    img = np.asarray(t.result)
+                    ref = np.asarray(rend(DenseGrid(f.decompress(), f.bbox_min, f.bbox_max)))
+                    row.update(rank=list(f.rank), storage_bytes=int(f.storage_bytes),
+                               max_rel_diff=float(np.abs(img - ref).max() / np.abs(ref).max()))
+                rows[k] = row
+            out[lname] = dict(phase_g=kw["phase_g"], sun=kw["sun"] is not None, rows=rows,
+                              loadavg_start=load0, loadavg_end=load1,
+                              note=f"median of {repeats} interleaved rounds, {p.size}^2")
+            log(f"  render floor ({lname}): " + ", ".join(
+                f"{k} {r['render_s'] * 1e3:.1f} ms x{r['render_vs_bare']:.2f}"
+                for k, r in rows.items()))
+        return out
 
     def samples(self, count):
         s = self.setup
@@ -356,13 +472,79 @@ def scene_markdown(name, res) -> str:
     return "\n".join(lines)
 
 
+def floor_markdown(res) -> str:
+    lines = ["# bench_fields --render-floor: Tucker renders against the bare march", "",
+             Bench.render_floor.__doc__.replace("\n        ", " ").strip(), ""]
+    for label, run in res["runs"].items():
+        m = run["machine"]
+        lines += [f"## {label}: shfit at {run['shfit_git'] or '?'} ({run['shfit_path']}),"
+                  f" {run.get('size', '?')}^2",
+                  "", f"Load {m['loadavg_start'][0]:.1f} -> {m['loadavg_end'][0]:.1f}; "
+                  f"{m['cpu']}, {m['cpus']} cores, {m['dtype']}.", ""]
+        for scene, lights in run["scenes"].items():
+            for lname, fl in lights.items():
+                lines += [f"### {scene}, {lname} light (phase g = {fl['phase_g']}, sun "
+                          f"{'yes' if fl['sun'] else 'no'}; {fl['note']}; load "
+                          f"{fl['loadavg_start'][0]:.1f} -> {fl['loadavg_end'][0]:.1f})", "",
+                          "| method | render ms (min-max) | x bare march | per-round ratio"
+                          " median (min-max) | CPU s, x bare march | image vs decompressed |",
+                          "|---|---|---|---|---|---|"]
+                for k, r in fl["rows"].items():
+                    lines.append(
+                        f"| {k} | {r['render_s'] * 1e3:.1f} ({r['render_min_s'] * 1e3:.1f}-"
+                        f"{r['render_max_s'] * 1e3:.1f}) | {r['render_vs_bare']:.2f} | "
+                        f"{r['ratio_rounds_median']:.2f} ({r['ratio_rounds_min']:.2f}-"
+                        f"{r['ratio_rounds_max']:.2f}) | {r['cpu_s']:.3f}, "
+                        f"{r['cpu_vs_bare']:.2f} | {fnum(r.get('max_rel_diff'), '.1e')} |")
+                lines.append("")
+    return "\n".join(lines)
+
+
+def render_floor_main(a, scenes):
+    """``--render-floor``: `Bench.render_floor` per scene, merged under ``a.label``."""
+    facts = machine_facts()
+    shfit_dir = Path(shfit.__file__).resolve().parent
+    try:
+        head = subprocess.run(("git", "rev-parse", "HEAD"), cwd=shfit_dir, capture_output=True,
+                              text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        head = None
+    path = results_path("bench_fields_render_floor", a.quick)
+    res = json.loads(path.read_text()) if path.exists() else dict(runs={})
+    run = dict(shfit_path=str(shfit_dir), shfit_git=head, scenes={}, machine=facts)
+    res["runs"][a.label] = run
+    plan = QUICK if a.quick else FULL
+    if a.size:
+        plan = dataclasses.replace(plan, size=int(a.size))
+    for name in scenes:
+        if name == "wdas" and not (ROOT / ".." / "shared" / "data").is_dir():
+            log(f"{name}: ../shared/data is absent, skipped")
+            continue
+        log(f"{name} ({SCENES[name]}) render floor at {plan.size}^2, shfit at {shfit_dir}")
+        b = Bench(load_config(ROOT / SCENES[name], list(plan.overrides)), plan, probes=False)
+        b.sweep_grid()
+        run["scenes"][name] = b.render_floor()
+        run["size"] = plan.size
+        run["machine"] = finish_facts(dict(facts))
+        write_json(path, res)
+        write_text(path.with_suffix(".md"), floor_markdown(res))
+    log("wrote", path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--scenes", default=None, help="comma-separated: default,wdas")
+    ap.add_argument("--render-floor", action="store_true",
+                    help="time only the Tucker renders against the bare march")
+    ap.add_argument("--label", default="current", help="--render-floor: the run's name")
+    ap.add_argument("--size", type=int, default=None,
+                    help="--render-floor: image size (default: the plan's error size)")
     a = ap.parse_args(argv)
     plan = QUICK if a.quick else FULL
     scenes = (a.scenes or ("default" if a.quick else "default,wdas")).split(",")
+    if a.render_floor:
+        return render_floor_main(a, scenes)
     facts = machine_facts()
     out = dict(machine=facts, plan=dataclasses.asdict(plan), scenes={})
     md = ["# bench_fields: fields against the dense grid at equal FLIP (issue 11)", "",
@@ -382,7 +564,8 @@ def main(argv=None):
         res = dict(facts=dict(config=SCENES[name], shape=list(b.volume.shape),
                               size=plan.size, bands=b.setup.bands),
                    reference_s=b.reference_s, floor=b.floor, bare=b.bare,
-                   rows=b.rows, summary=b.summary(), wall_s=time.perf_counter() - t0)
+                   rows=b.rows, summary=b.summary(), render_floor=b.render_floor(),
+                   wall_s=time.perf_counter() - t0)
         out["scenes"][name] = res
         md.append(scene_markdown(name, res))
         # written after every scene (a long run keeps what it finished)

@@ -20,7 +20,9 @@ runs inside the fused march at all; `field_evaluator` is the two-pass path's
 phase and a direct sun (docs/design.md, physics): per chunk of rays it computes each
 ray's effective light ``4π l'(d)`` (`shfit.phase.effective_light`; a global
 polynomial's per-ray Chebyshev coefficients take it in at once, so its steps stay
-3-channel Clenshaw sums) and the sun's ``4π E p(s·d)``; per sample it adds one dot
+3-channel Clenshaw sums; a `GridShader` with an SH ``factor`` (`shfit.tucker.TuckerGrid`)
+takes it into ``factor^T 4π l'(d)``, so its steps read ``R < K`` channels) and the
+sun's ``4π E p(s·d)``; per sample it adds one dot
 product ``t · 4π l'(d)`` and one scalar lookup ``T(x → sun)``. The march divides by
 ``4π`` as for the isotropic light.
 """
@@ -40,6 +42,7 @@ from .fields import DenseGrid, Exact, FoldedGrid
 from .fit import MLS, GlobalPoly, LocalPoly, axis_tables, poly_exponents
 from .octree import OctreePoly
 from .phase import effective_light, hg, phase_light
+from .tucker import TuckerGrid
 from .volume import trilinear
 
 __all__ = [
@@ -93,14 +96,21 @@ class EvalShader(Shader):
 
 
 class GridShader(Shader):
-    """Dense-grid lookups (`shfit.volume.trilinear`) of ``values (gx, gy, gz, R)``."""
+    """Dense-grid lookups (`shfit.volume.trilinear`) of ``values (gx, gy, gz, R)``; with
+    ``factor (K, R)`` (a `shfit.tucker.TuckerGrid`) the values are ``lookup @ factor^T``
+    (``K`` channels), and a per-ray light folds into the factor (`LitShader`)."""
 
     values: Array
     bbox_min: Array
     bbox_max: Array
+    factor: Any = None
+
+    def lookup(self, ctx, x, t):
+        return trilinear(self.values, self.bbox_min, self.bbox_max, x, one_gather=True)
 
     def __call__(self, ctx, x, t):
-        return trilinear(self.values, self.bbox_min, self.bbox_max, x, one_gather=True)
+        v = self.lookup(ctx, x, t)
+        return v if self.factor is None else v @ self.factor.T
 
 
 def poly_eval(u, coeffs, degree, basis):
@@ -195,13 +205,15 @@ def make_shader(field, light) -> Shader:
         g = None if fold is None else fold(light)
         if g is not None:
             field, light = g, None
-    else:  # a compressed grid (shfit.tucker.TuckerField) renders from its decompressed grid
+    else:  # a compressed grid (shfit.tucker.TuckerField) renders from its expanded grid
         grid = getattr(field, "render_grid", None)
         g = None if grid is None else grid()
         if g is not None:
             field = g
     if isinstance(field, DenseGrid | FoldedGrid):
         return GridShader(field.values, field.bbox_min, field.bbox_max)
+    if isinstance(field, TuckerGrid):
+        return GridShader(field.values, field.bbox_min, field.bbox_max, field.U_sh)
     return EvalShader(field, light)
 
 
@@ -227,6 +239,8 @@ class LitShader(Shader):
         lp = None
         if self.M is not None:
             lp = effective_light(self.M.astype(o.dtype), d)  # (C, K, 3)
+            if self._factored:  # fold into the grid's SH factor: (C, R, 3), R < K
+                lp = jnp.einsum("ke,ckj->cej", self.inner.factor.astype(o.dtype), lp)
             if isinstance(self.inner, LineShader):  # fold into the per-ray polynomial
                 mid, inv_rad, a = ci  # a (N, K, C)
                 ci, lp = (mid, inv_rad, jnp.einsum("nkc,ckj->njc", a, lp)), None
@@ -236,9 +250,15 @@ class LitShader(Shader):
             ps = p[:, None] * jnp.asarray(self.sun_E, d.dtype)  # (C, 3)
         return ci, lp, ps
 
+    @property
+    def _factored(self) -> bool:
+        """A HG light folded per ray into a `GridShader`'s factor (``prepare``)."""
+        return (self.M is not None and isinstance(self.inner, GridShader)
+                and self.inner.factor is not None)
+
     def __call__(self, ctx, x, t):
         ci, lp, ps = ctx
-        v = self.inner(ci, x, t)
+        v = self.inner.lookup(ci, x, t) if self._factored else self.inner(ci, x, t)
         if lp is not None:
             v = jnp.einsum("ck,ckj->cj", v, lp)
         if self.sun_T is None:

@@ -26,10 +26,32 @@ Folding the light (`TuckerField.fold_light`): an image reads ``eval(x) @ light_s
 ``(K, 3)``, which is the same model with ``U_sh`` replaced by ``light_sh^T U_sh``
 ``(3, r_sh)``: a 3-channel field. The separable contraction still costs
 ``r_x r_y r_z * 3`` per sample (5184 at rank 12, measured 20-50x the bare march), so by
-default the folded field is decompressed once per render into a 3-channel grid
-(`shfit.fields.FoldedGrid`, what a dense grid folds into too) and the march reads
-trilinear corners: the stored field is the Tucker factors, the render's working set
-that folded grid (3 MB at 64^3 in float32).
+default the light is folded into the core (``s * core ×4 light^T U_sh``, ``r_x r_y r_z
+3``) and that is expanded once per render into a 3-channel grid
+(`shfit.fields.FoldedGrid`, what a dense grid folds into too; ``O(g_x g_y g_z r_x 3)``,
+0.9 ms CPU at 64^3, rank 12) and the march reads trilinear corners: the stored field is
+the Tucker factors, the render's working set that folded grid (3 MB at 64^3 in
+float32). A Henyey-Greenstein phase makes the light per ray (``l'(d)``, `shfit.phase`):
+the march then reads `TuckerGrid` (`TuckerField.render_grid`: the spatial modes
+expanded, ``(g_x, g_y, g_z, r_sh)``, with ``U_sh`` kept), each ray's light is folded
+into ``U_sh^T l'(d)`` ``(r_sh, 3)`` once per ray (`shfit.shading.LitShader`), and a
+sample reads ``r_sh`` channels and contracts ``r_sh * 3`` instead of ``K`` and ``K * 3``.
+
+Measured (experiments/bench_fields.py ``--render-floor``,
+``results/bench_fields_render_floor.json``; process CPU time, median of 9 interleaved
+rounds with the bare march, float32, 2-core CPU at load 4-7, the images equal the
+decompressed grid's to 3e-7 relative): render / bare march of ranks (8,8,8,6) to
+(16,16,16,8) on the default scene (HG g = 0.6 and a direct sun), 96^2: 3.6-3.9x
+(4.6-4.7x before the per-ray fold; the dense 64-node grid 4.6x), 256^2: 2.8-3.0x
+(3.3-3.4x); the Disney cloud at 96^2: 3.8-3.9x (4.7x). Isotropic, no sun: 1.7-1.8x at
+96^2 and 1.43x at 256^2 on the default scene, 1.5x on the Disney cloud, equal to the
+dense grid's folded render; the march alone (shader built outside the call) 1.35-1.45x,
+the 3-channel lookup's own cost. The issue's 1.25x is missed: the folded lookup is a
+second trilinear gather beside the density's, a render's fixed costs (the
+traceability check, the background) weigh at 96^2, and with a sun its 8-gather lookup
+(`shfit.sun.SunGrid.eval`) costs more than the field (a one-off measurement of the
+default scene's march at 96^2, rank 12, load 5: 3.4x the bare march, 2.35x with that
+lookup as one gather, the same image; 2.0x with no sun).
 
 Fitting from a grid (`tucker_from_grid`). HOSVD (sequentially truncated: the leading
 left singular vectors of each unfolding, mode by mode, then the core by projection) and
@@ -109,12 +131,15 @@ from .fields import (
     TransferField,
     check_storage_dtype,
     compute_dtype,
+    read,
     storage_dtype_for,
 )
 from .fit import GramFactor, factor_batched, solve_batched
+from .volume import trilinear
 
 __all__ = [
     "TuckerField",
+    "TuckerGrid",
     "tucker_from_grid",
     "tucker_from_samples",
     "grid_shape",
@@ -397,26 +422,88 @@ class TuckerField(TransferField):
         if light.ndim != 2 or light.shape[0] != self.U_sh.shape[0]:
             raise ValueError(f"TuckerField.fold_light: light_sh must be ({self.U_sh.shape[0]},"
                              f" 3); got {light.shape}")
-        folded = _fold_jit(self, light)
         if expand is None:
             expand = 3 * int(np.prod(self.grid_shape)) * jnp.dtype(dt).itemsize \
                 <= FOLD_EXPAND_MAX_BYTES
         if not expand:
-            return folded
-        return FoldedGrid(_decompress_jit(folded), self.bbox_min.astype(dt),
+            return _fold_jit(self, light)
+        return FoldedGrid(_fold_expand_jit(self, light), self.bbox_min.astype(dt),
                           self.bbox_max.astype(dt), self.n_bands)
 
-    def render_grid(self) -> DenseGrid | None:
-        """The decompressed `shfit.fields.DenseGrid` ``(g_x, g_y, g_z, K)`` the fused march
-        reads when the light cannot be folded in (transfer images, a HG phase, a direct
-        sun: `shfit.shading.make_shader`), or None when it would exceed
-        `FOLD_EXPAND_MAX_BYTES` (then the march evaluates the factors)."""
+    def render_grid(self) -> TuckerGrid | DenseGrid | None:
+        """What the fused march reads when the light cannot be folded in before the march
+        (transfer images, a HG phase: `shfit.shading.make_shader`): with ``r_sh < C`` the
+        spatially decompressed `TuckerGrid` ``(g_x, g_y, g_z, r_sh)`` and ``U_sh`` (a HG
+        phase's per-ray light is folded into ``U_sh`` once per ray, so a sample reads
+        ``r_sh`` channels, not ``K``), else the decompressed `shfit.fields.DenseGrid`
+        ``(g_x, g_y, g_z, K)``; None when it would exceed `FOLD_EXPAND_MAX_BYTES` (then
+        the march evaluates the factors)."""
         dt = self.compute_dtype
-        if self.channels * int(np.prod(self.grid_shape)) * jnp.dtype(dt).itemsize \
-                > FOLD_EXPAND_MAX_BYTES:
+        r_sh = self.rank[3]
+        keep_factor = r_sh < self.channels
+        if (r_sh if keep_factor else self.channels) * int(np.prod(self.grid_shape)) \
+                * jnp.dtype(dt).itemsize > FOLD_EXPAND_MAX_BYTES:
             return None
-        return DenseGrid(_decompress_jit(self), self.bbox_min.astype(dt),
-                         self.bbox_max.astype(dt))
+        lo, hi = self.bbox_min.astype(dt), self.bbox_max.astype(dt)
+        if keep_factor:
+            return TuckerGrid(_spatial_jit(self), self.U_sh.astype(dt), lo, hi, self.n_bands)
+        return DenseGrid(_decompress_jit(self), lo, hi)
+
+
+class TuckerGrid(TransferField):
+    """A `TuckerField` decompressed along its spatial modes only: ``values (g_x, g_y,
+    g_z, r_sh) = s * core ×1 U_x ×2 U_y ×3 U_z`` and the SH factor ``U_sh (C, r_sh)``, so
+    ``eval(x) = trilinear(values)(x) @ U_sh^T`` (trilinear interpolation is linear in the
+    values: equal to the decompressed grid's trilinear value to round-off). A render-time
+    working set (`TuckerField.render_grid`), in `compute_dtype`: a light ``l (C, 3)``,
+    one per render or one per ray (a HG phase, `shfit.shading.LitShader`), folds into
+    ``U_sh^T l`` ``(r_sh, 3)``, and a march sample then reads the ``r_sh`` channels of
+    8 corners and contracts ``r_sh * 3``, never ``C``."""
+
+    values: Array
+    U_sh: Array
+    bbox_min: Array
+    bbox_max: Array
+    n_bands: int = eqx.field(static=True)
+    _stored: ClassVar[tuple[str, ...]] = ("values", "U_sh")
+
+    def __check_init__(self):
+        if self.values.ndim != 4 or self.U_sh.ndim != 2 \
+                or self.U_sh.shape[1] != self.values.shape[3]:
+            raise ValueError(f"TuckerGrid: values must be (g_x, g_y, g_z, r_sh) and U_sh"
+                             f" (C, r_sh); got {self.values.shape}, {self.U_sh.shape}")
+
+    def lookup(self, points):
+        """``(n, r_sh)`` trilinear values of ``values`` at ``points``."""
+        points = jnp.asarray(points, compute_dtype(self.values.dtype))
+        return trilinear(read(self.values), self.bbox_min.astype(points.dtype),
+                         self.bbox_max.astype(points.dtype), points)
+
+    def eval(self, points):
+        v = self.lookup(points)
+        return v @ read(self.U_sh, v.dtype).T
+
+    def fold_light(self, light_sh: Float[ArrayLike, "C 3"]) -> FoldedGrid:
+        """`shfit.fields.FoldedGrid` of ``values @ (U_sh^T light_sh)``."""
+        v = read(self.values)
+        light = jnp.asarray(light_sh, v.dtype)
+        if light.ndim != 2 or light.shape[0] != self.U_sh.shape[0]:
+            raise ValueError(f"TuckerGrid.fold_light: light_sh must be ({self.U_sh.shape[0]},"
+                             f" 3); got {light.shape}")
+        return FoldedGrid(v @ (read(self.U_sh, v.dtype).T @ light), self.bbox_min,
+                          self.bbox_max, self.n_bands)
+
+    @property
+    def bands(self) -> int:
+        return self.n_bands
+
+    @property
+    def name(self) -> str:
+        return "tucker_grid"
+
+    @property
+    def storage_bytes(self) -> int:
+        return int(sum(a.size * a.dtype.itemsize for a in (self.values, self.U_sh)))
 
 
 @eqx.filter_jit
@@ -428,6 +515,32 @@ def _fold_jit(field: TuckerField, light):
 @eqx.filter_jit
 def _decompress_jit(field: TuckerField):
     return field.decompress()
+
+
+def _expand_spatial(C, field, dt):
+    """``C ×3 U_z ×2 U_y ×1 U_x`` for ``C (r_x, r_y, r_z, c)``, one jitted einsum chain
+    (the last, largest product a plain matmul over ``r_x``: about 4x less time than
+    `_multi`'s transposes at 64^3, measured on the 2-core CPU)."""
+    C = jnp.einsum("abde,kd->abke", C, field.U_z.astype(dt))
+    C = jnp.einsum("abke,jb->ajke", C, field.U_y.astype(dt))
+    return jnp.einsum("ajke,ia->ijke", C, field.U_x.astype(dt))
+
+
+@eqx.filter_jit
+def _spatial_jit(field: TuckerField):
+    """``s * core ×1 U_x ×2 U_y ×3 U_z`` ``(g_x, g_y, g_z, r_sh)`` (`TuckerGrid`)."""
+    dt = field.compute_dtype
+    return _expand_spatial(jnp.asarray(field.scale, dt) * field.core.astype(dt), field, dt)
+
+
+@eqx.filter_jit
+def _fold_expand_jit(field: TuckerField, light):
+    """The light folded into the core first, ``s * core ×4 (light^T U_sh)`` ``(r_x, r_y,
+    r_z, 3)``, then expanded to the ``(g_x, g_y, g_z, 3)`` grid: ``O(g_x g_y g_z r_x 3)``."""
+    dt = light.dtype
+    C = jnp.asarray(field.scale, dt) * jnp.einsum(
+        "abde,ke,kc->abdc", field.core.astype(dt), field.U_sh.astype(dt), light)
+    return _expand_spatial(C, field, dt)
 
 
 def float16_error_bound(field: TuckerField) -> np.ndarray:

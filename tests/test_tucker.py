@@ -13,12 +13,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shfit import render, tucker
+from shfit import render, shading, tucker
 from shfit.camera import Camera
 from shfit.fields import DenseGrid, FoldedGrid
+from shfit.sun import Sun, sun_grid
 from shfit.tucker import (
     FP16_UNIT_ROUNDOFF,
     TuckerField,
+    TuckerGrid,
     check_rank,
     float16_error_bound,
     grid_shape,
@@ -302,6 +304,58 @@ def test_render_equals_render_of_decompressed_grid(monkeypatch, expand, phase_g)
     a = np.asarray(render.render_image(vol, f, light, cam, background=None, phase_g=phase_g))
     b = np.asarray(render.render_image(vol, dense_of(f), light, cam, background=None,
                                        phase_g=phase_g))
+    assert np.abs(b).max() > 0
+    np.testing.assert_allclose(a, b, rtol=0, atol=RENDER_TOL_F32 * np.abs(b).max())
+
+
+def test_render_grid_keeps_the_sh_factor_and_equals_the_decompressed_grid():
+    """``r_sh < K``: the spatially decompressed `TuckerGrid` and ``U_sh``; its eval, and
+    its light folded (once, or per ray by the HG shader), equal the decompressed grid's."""
+    rng = np.random.default_rng(15)
+    G = (low_rank_grid(rng) + 0.05 * rng.normal(size=SHAPE)).astype(np.float32)
+    f = tucker_from_grid(G, BOX, RANK, iterations=ITER)
+    g = f.render_grid()
+    assert isinstance(g, TuckerGrid) and g.values.shape == f.grid_shape + (RANK[3],)
+    assert g.U_sh.shape == (9, RANK[3]) and g.bands == 3
+    p = jnp.asarray(query_points(rng), jnp.float32)
+    ref = np.asarray(dense_of(f).eval(p))
+    np.testing.assert_allclose(np.asarray(g.eval(p)), ref, rtol=0,
+                               atol=EVAL_TOL_F32 * np.abs(ref).max())
+    light = jnp.asarray(rng.normal(size=(9, 3)), jnp.float32)
+    folded = g.fold_light(light)
+    assert isinstance(folded, FoldedGrid)
+    np.testing.assert_allclose(np.asarray(folded.eval(p)), ref @ np.asarray(light), rtol=0,
+                               atol=EVAL_TOL_F32 * np.abs(ref @ np.asarray(light)).max())
+    sh = shading.make_shader(f, None)  # transfer images / the HG inner shader
+    assert isinstance(sh, shading.GridShader) and sh.factor is not None
+    np.testing.assert_allclose(np.asarray(sh(None, p, None)), ref, rtol=0,
+                               atol=EVAL_TOL_F32 * np.abs(ref).max())
+    lit = shading.make_lit_shader(f, light, phase_g=0.5)
+    assert lit._factored
+    with pytest.raises(ValueError, match="light_sh"):
+        g.fold_light(jnp.ones((4, 3)))
+    # r_sh = K: nothing to gain from the factor, the K-channel decompressed grid
+    full = tucker_from_grid(G, BOX, (3, 2, 3, 9), iterations=0).render_grid()
+    assert isinstance(full, DenseGrid) and full.values.shape[-1] == 9
+
+
+@pytest.mark.parametrize("phase_g", [0.0, 0.5])
+def test_render_with_sun_equals_render_of_decompressed_grid(phase_g):
+    """A HG phase and a direct sun: the per-ray light folded into ``U_sh`` (``r_sh``
+    channels per sample) against the decompressed K-channel grid, the same sun field."""
+    rng = np.random.default_rng(16)
+    d = rng.uniform(size=(9, 7, 6)).astype(np.float32) ** 2
+    vol = Volume(d, BOX[0], BOX[1], sigma_scale=3.0)
+    G = (low_rank_grid(rng) + 0.05 * rng.normal(size=SHAPE)).astype(np.float32)
+    f = tucker_from_grid(G, BOX, RANK, iterations=ITER)
+    light = jnp.asarray(np.abs(rng.normal(size=(9, 3))), jnp.float32)
+    cam = Camera((0.3, -5.0, 1.6), (0.0, -0.5, 1.5), fov=40.0, width=12, height=10)
+    sun = Sun(np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8]),
+              np.array([2.0, 1.8, 1.5]))
+    sT = sun_grid(vol, vol.shape, sun.direction)
+    kw = dict(background=None, phase_g=phase_g, sun=sun, sun_field=sT)
+    a = np.asarray(render.render_image(vol, f, light, cam, **kw))
+    b = np.asarray(render.render_image(vol, dense_of(f), light, cam, **kw))
     assert np.abs(b).max() > 0
     np.testing.assert_allclose(a, b, rtol=0, atol=RENDER_TOL_F32 * np.abs(b).max())
 
