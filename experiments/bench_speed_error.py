@@ -41,6 +41,9 @@ Sweeps (SH bands 4 unless stated):
 - weighted against unweighted: ``[fit] weights = "views"`` (channel weights from the
   sun12 light) beside ``"none"`` for global, local and MLS at their best placement and
   for the Tucker fields;
+- the octree (``[fit] model = "octree"``, `shfit.octree`: the local model's cells refined
+  by the held-out weighted residual) at the fixed count and the local model's best
+  placement, unweighted and weighted;
 - Tucker fields in float16 (`TUCKER_RANKS`): factorised from the swept 64-node grid
   (its sweep counted in their precompute) and fitted straight from the samples;
 - dense SH grids (swept build) with `DENSE_NODES` nodes on the long axis (cubic cells),
@@ -308,7 +311,7 @@ class Bench:
             deg = None
         else:
             deg = {"global": cfg.fit.degree, "local": cfg.fit.local_degree,
-                   "mls": cfg.fit.mls_degree}[model]
+                   "octree": cfg.fit.local_degree, "mls": cfg.fit.mls_degree}[model]
             label = f"{model} d{deg} n{count}"
             info = {}
         return self.measure(field, bands, slow=model in self.a.slow_models,
@@ -477,7 +480,7 @@ def plots(rows, out_prefix: Path, light_names):
     import matplotlib.pyplot as plt
 
     colors = dict(global_="tab:blue", local="tab:green", mls="tab:purple", dense="tab:red",
-                  tucker="tab:brown", tucker_samples="tab:olive")
+                  tucker="tab:brown", tucker_samples="tab:olive", octree="tab:cyan")
     paths = []
     for xkey, xlabel in (("render_s", "render time s (after compile)"),
                          ("precompute_s", "precompute time s"),
@@ -488,7 +491,7 @@ def plots(rows, out_prefix: Path, light_names):
             pts = [(r[xkey], r["image"][ln]["flip"], r) for r in rows
                    if r.get(xkey) not in (None, 0) and r["kind"] in ("fitted", "dense")
                    and r["bands"] == 4]
-            for model in ("global", "local", "mls", "tucker", "tucker_samples"):
+            for model in ("global", "local", "octree", "mls", "tucker", "tucker_samples"):
                 for weighted in (False, True):
                     for iso in (False, True):
                         sel = [(x, y) for x, y, r in pts if r["model"] == model
@@ -1024,6 +1027,10 @@ def main(argv=None):
                             grid_nodes=tk_nodes)
             if w == "none" and rank == (TUCKER_RANKS_QUICK if q else TUCKER_RANKS)[-1]:
                 keep[f"tucker@{'x'.join(map(str, rank))}"] = (f, 4)
+    # The local model's cells refined as an octree by the held-out weighted residual
+    # (`shfit.octree`), at the local model's best placement, unweighted and weighted.
+    for w in ("none", "views"):
+        b.fitted("octree", nfix, sweep="octree", strategy=best_place["local"], weights=w)
     ts_rank = TUCKER_RANKS_QUICK[-1] if q else TUCKER_RANKS[-1]
     for w in ("none", "views"):
         b.fitted("tucker_samples", nfix, sweep="tucker", strategy=best_place["local"],
