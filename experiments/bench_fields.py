@@ -476,14 +476,15 @@ def floor_markdown(res) -> str:
     lines = ["# bench_fields --render-floor: Tucker renders against the bare march", "",
              Bench.render_floor.__doc__.replace("\n        ", " ").strip(), ""]
     for label, run in res["runs"].items():
-        m = run["machine"]
-        lines += [f"## {label}: shfit at {run['shfit_git'] or '?'} ({run['shfit_path']}),"
-                  f" {run.get('size', '?')}^2",
-                  "", f"Load {m['loadavg_start'][0]:.1f} -> {m['loadavg_end'][0]:.1f}; "
-                  f"{m['cpu']}, {m['cpus']} cores, {m['dtype']}.", ""]
-        for scene, lights in run["scenes"].items():
-            for lname, fl in lights.items():
-                lines += [f"### {scene}, {lname} light (phase g = {fl['phase_g']}, sun "
+        lines += [f"## {label}: shfit at {run['shfit_git'] or '?'} ({run['shfit_path']})", ""]
+        for scene, sc in run["scenes"].items():
+            m = sc["machine"]
+            lines += [f"Scene {scene} at {sc['size']}^2: benchmark at {m['git']} (dirty "
+                      f"{m['dirty']}), {m['started']}, load {m['loadavg_start'][0]:.1f} -> "
+                      f"{m['loadavg_end'][0]:.1f}; {m['cpu']}, {m['cpus']} cores, "
+                      f"{m['dtype']}.", ""]
+            for lname, fl in sc["lights"].items():
+                lines += [f"### {label}: {scene}, {lname} light (phase g = {fl['phase_g']}, sun "
                           f"{'yes' if fl['sun'] else 'no'}; {fl['note']}; load "
                           f"{fl['loadavg_start'][0]:.1f} -> {fl['loadavg_end'][0]:.1f})", "",
                           "| method | render ms (min-max) | x bare march | per-round ratio"
@@ -511,8 +512,9 @@ def render_floor_main(a, scenes):
         head = None
     path = results_path("bench_fields_render_floor", a.quick)
     res = json.loads(path.read_text()) if path.exists() else dict(runs={})
-    run = dict(shfit_path=str(shfit_dir), shfit_git=head, scenes={}, machine=facts)
-    res["runs"][a.label] = run
+    # a label's scenes accumulate over runs (each with its own machine facts)
+    run = res["runs"].setdefault(a.label, dict(scenes={}))
+    run.update(shfit_path=str(shfit_dir), shfit_git=head)
     plan = QUICK if a.quick else FULL
     if a.size:
         plan = dataclasses.replace(plan, size=int(a.size))
@@ -523,9 +525,9 @@ def render_floor_main(a, scenes):
         log(f"{name} ({SCENES[name]}) render floor at {plan.size}^2, shfit at {shfit_dir}")
         b = Bench(load_config(ROOT / SCENES[name], list(plan.overrides)), plan, probes=False)
         b.sweep_grid()
-        run["scenes"][name] = b.render_floor()
-        run["size"] = plan.size
-        run["machine"] = finish_facts(dict(facts))
+        lights = b.render_floor()
+        run["scenes"][name] = dict(size=plan.size, lights=lights,
+                                   machine=finish_facts(dict(facts)))
         write_json(path, res)
         write_text(path.with_suffix(".md"), floor_markdown(res))
     log("wrote", path)
