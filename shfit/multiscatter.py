@@ -73,10 +73,7 @@ agreement). A bounce of the 24^3 Gaussian blob with 16 SH + 1 sun channels over 
 directions takes 0.2-0.5 s after a 12 s compile; 32^3 x 17 channels x 256 directions
 3.9 s. At albedo 0.99 under the sky and a direct sun, the image of N bounces differs
 from that of 8 by 20% (N = 1, single scattering), 11%, 6.7%, 4.0%, 2.4%, 1.3%, 0.5%
-(N = 7) of the mean radiance over the blob (mean absolute difference; measured with
-the source taken linear in distance, before the ``τ``-linear form moved the blob's
-bounce light by under 4%: `experiments/bench_bounces.py` has both clouds'
-figures with it). With ``g > 0``
+(N = 7) of the mean radiance over the blob (mean absolute difference). With ``g > 0``
 a run pays two dense sweeps (``t`` and ``t*``) before the bounces and one more render
 pass (the diffuse part's isotropic one).
 
