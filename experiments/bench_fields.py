@@ -528,6 +528,7 @@ def render_floor_main(a, scenes):
         lights = b.render_floor()
         run["scenes"][name] = dict(size=plan.size, lights=lights,
                                    machine=finish_facts(dict(facts)))
+        res["machine"] = run["scenes"][name]["machine"]  # the last run's (provenance)
         write_json(path, res)
         write_text(path.with_suffix(".md"), floor_markdown(res))
     log("wrote", path)

@@ -37,18 +37,19 @@ expanded, ``(g_x, g_y, g_z, r_sh)``, with ``U_sh`` kept), each ray's light is fo
 into ``U_sh^T l'(d)`` ``(r_sh, 3)`` once per ray (`shfit.shading.LitShader`), and a
 sample reads ``r_sh`` channels and contracts ``r_sh * 3`` instead of ``K`` and ``K * 3``.
 
-Measured (experiments/bench_fields.py ``--render-floor``,
-``results/bench_fields_render_floor.json``; process CPU time, median of 9 interleaved
-rounds with the bare march, float32, 2-core CPU at load 4-7, the images equal the
-decompressed grid's to 3e-7 relative): render / bare march of ranks (8,8,8,6) to
-(16,16,16,8) on the default scene (HG g = 0.6 and a direct sun), 96^2: 3.6-3.9x
-(4.6-4.7x before the per-ray fold; the dense 64-node grid 4.6x), 256^2: 2.8-3.0x
-(3.3-3.4x); the Disney cloud at 96^2: 3.8-3.9x (4.7x). Isotropic, no sun: 1.7-1.8x at
-96^2 and 1.43x at 256^2 on the default scene, 1.5x on the Disney cloud, equal to the
-dense grid's folded render; the march alone (shader built outside the call) 1.35-1.45x,
-the 3-channel lookup's own cost. The issue's 1.25x is missed: the folded lookup is a
-second trilinear gather beside the density's, a render's fixed costs (the
-traceability check, the background) weigh at 96^2, and with a sun its 8-gather lookup
+Measured (experiments/bench_fields.py ``--render-floor`` at ea84fee,
+``results/bench_fields_render_floor.json``; median of 9 rounds interleaved with the bare
+march, wall time, process CPU time within 2% of it, float32, 2-core CPU at load 3.6-5.3;
+the images equal the decompressed grid's to 3e-7 relative): render / bare march of ranks
+(8,8,8,6) to (16,16,16,8) on the default scene (HG g = 0.6 and a direct sun), 96^2:
+3.7-3.9x (4.9-5.1x before the per-ray fold; the dense 64-node grid 4.5x), 256^2:
+2.9-3.0x (3.3-3.4x); the Disney cloud at 96^2: 3.7-3.9x (4.8-4.9x). Isotropic, no
+sun: 1.71-1.75x at 96^2 (1.84-1.94x before the one-chain fold) and 1.46-1.52x at 256^2
+on the default scene, 1.53-1.55x on the Disney cloud, the dense grid's folded render
+(1.73x, 1.50x, 1.55x); the march alone (shader built outside the call) 1.38-1.46x, the
+3-channel lookup's own cost, as the dense grid's. The issue's 1.25x is missed: the
+folded lookup is a second trilinear gather beside the density's, a render's fixed costs
+(the traceability check, the background) weigh at 96^2, and with a sun its 8-gather lookup
 (`shfit.sun.SunGrid.eval`) costs more than the field (a one-off measurement of the
 default scene's march at 96^2, rank 12, load 5: 3.4x the bare march, 2.35x with that
 lookup as one gather, the same image; 2.0x with no sun).
