@@ -42,6 +42,7 @@ from .fields import DenseGrid, Exact, FoldedGrid
 from .fit import MLS, GlobalPoly, LocalPoly, axis_tables, poly_exponents
 from .octree import OctreePoly
 from .phase import effective_light, hg, phase_light
+from .sun import SunGrid
 from .tucker import TuckerGrid
 from .volume import trilinear
 
@@ -263,7 +264,10 @@ class LitShader(Shader):
             v = jnp.einsum("ck,ckj->cj", v, lp)
         if self.sun_T is None:
             return v
-        T = jnp.asarray(self.sun_T.eval(x), v.dtype)[:, None]
+        # a sun grid's corners by one gather, as the transfer grid's (`GridShader`)
+        T = self.sun_T.eval(x, one_gather=True) if isinstance(self.sun_T, SunGrid) \
+            else self.sun_T.eval(x)
+        T = jnp.asarray(T, v.dtype)[:, None]
         return v + T * ps if ps is not None else jnp.concatenate([v, T], axis=1)
 
 

@@ -114,11 +114,15 @@ class SunGrid(SunTransmittance):
         if self.values.ndim != 3:
             raise ValueError(f"SunGrid(values=...) must be (gx, gy, gz); got {self.values.shape}")
 
-    def eval(self, points):
+    def eval(self, points, *, one_gather: bool = False):
+        """``T`` at ``points``; ``one_gather`` (static) as `shfit.volume.trilinear`'s: the
+        same values, fetched by one gather (faster inside the march's loop,
+        `shfit.shading.LitShader`)."""
         # float16 storage: corners gathered as stored, weighted in float32 (cast on read)
         points = jnp.asarray(points, jnp.promote_types(self.values.dtype, jnp.float32))
         return trilinear(self.values[..., None], self.bbox_min.astype(points.dtype),
-                         self.bbox_max.astype(points.dtype), points)[..., 0]
+                         self.bbox_max.astype(points.dtype), points,
+                         one_gather=one_gather)[..., 0]
 
     @property
     def storage_bytes(self) -> int:
