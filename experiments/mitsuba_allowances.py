@@ -2,6 +2,7 @@
 plus the dense grid's bounces 2..N against long Mitsuba 3 runs (issue 14).
 
 Run:  python experiments/mitsuba_allowances.py [--quick] [--spp 256] [--seeds 16]
+                                              [--g 0,0.6,-0.3]
 Out:  experiments/results/mitsuba_allowances.json (``--quick``: ``_quick.json``) and a
       printed table.
 
@@ -22,6 +23,10 @@ medium covers:
   a B)^2)``: ``b_0`` the reference's own budget (`REF_REL_BIAS` and the footprint term),
   ``B`` the pixel's bounce light floored at 5% of its mean over the covered pixels;
 - ``sensitivity``: the global difference with the bounces left out, in the same unit.
+
+g = -0.3 (``--g``, not in the tests): bounces 2..N with the isotropic phase in the medium
+as it is (`shfit.multiscatter`: no negative forward peak), the stated approximation's
+measured error.
 
 ``--quick``: the blob only, 16 x 64 spp.
 """
@@ -86,6 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--spp", type=int, default=None)
     ap.add_argument("--seeds", type=int, default=16)
+    ap.add_argument("--g", default="0,0.6,-0.3", help="HG g values (comma list)")
     args = ap.parse_args(argv)
     import test_mitsuba as tm
 
@@ -99,7 +105,7 @@ def main(argv=None) -> int:
         except BaseException as e:  # the Disney cloud skips (pytest.skip) without data
             C.log(f"{scene}: skipped ({type(e).__name__}: {e})")
             continue
-        for g in (0.0, 0.6):
+        for g in (float(x) for x in args.g.split(",")):
             for n in (2, 8):
                 r = measure(tm, scene, g, n, args.seeds, spp)
                 rows.append(r)

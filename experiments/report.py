@@ -23,6 +23,7 @@ Both modes also *print* (never fail on) a provenance flag for each result a bloc
   written before ``experiments/_common.py`` recorded it);
 - ``dirty``: ``machine.dirty``, the measured code differed from the commit;
 - ``stale``: a module the result measures differs between its commit and ``HEAD``
+  in code (a change to docstrings and comments alone leaves it fresh)
   (``git diff --name-only <commit> HEAD -- <modules>``; the flag names them). The
   modules a result measures (`measured_modules`) are the ``shfit/`` modules reachable
   by imports from the script that wrote it (its ``machine.command``: ``bench_x.py`` is
@@ -155,7 +156,35 @@ def changed_since(commit: str, modules: list[str]) -> list[str] | None:
     r = _git("diff", "--name-only", commit, "HEAD", "--", *modules)
     if r.returncode != 0:
         return None
-    return sorted(x for x in r.stdout.splitlines() if x)
+    return sorted(x for x in r.stdout.splitlines() if x and not _same_code(commit, x))
+
+
+def _code(source: str) -> str | None:
+    """A Python module's syntax tree without its docstrings and comments (`ast.dump`),
+    or None when it does not parse."""
+    try:
+        tree = ast.parse(source)
+    except SyntaxError:
+        return None
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
+
+
+def _same_code(commit: str, path: str) -> bool:
+    """Whether a ``.py`` file changed only in docstrings and comments between
+    ``commit`` and HEAD (so a result measured at ``commit`` still measures it)."""
+    if not path.endswith(".py"):
+        return False
+    old, new = _git("show", f"{commit}:{path}"), _git("show", f"HEAD:{path}")
+    if old.returncode != 0 or new.returncode != 0:
+        return False
+    a, b = _code(old.stdout), _code(new.stdout)
+    return a is not None and a == b
 
 
 def script_of(name: str, d: dict) -> Path:

@@ -45,8 +45,8 @@ events: against Mitsuba's ``max_depth = N + 1`` this is part of the approximatio
 measured error (below). At ``g = 0``, ``f = 0``: the reduced medium is the medium,
 ``forward`` vanishes and the result is the isotropic one above exactly. For ``g < 0`` a
 negative forward peak would make ``p`` negative, so ``f = max(g, 0) = 0``: bounces
-``2..N`` with the isotropic phase in the medium as it is (a stated approximation, not
-validated against Mitsuba).
+``2..N`` with the isotropic phase in the medium as it is (a stated approximation,
+measured below).
 
 **The sweep** (`bounce`). For each direction of a sphere rule (the dense grid's
 directions and weights), the inner integral ``I(x) = ∫_0^Δ e^{-τ(s)} σ_s t^{(n)}(x + sω)
@@ -73,7 +73,10 @@ agreement). A bounce of the 24^3 Gaussian blob with 16 SH + 1 sun channels over 
 directions takes 0.2-0.5 s after a 12 s compile; 32^3 x 17 channels x 256 directions
 3.9 s. At albedo 0.99 under the sky and a direct sun, the image of N bounces differs
 from that of 8 by 20% (N = 1, single scattering), 11%, 6.7%, 4.0%, 2.4%, 1.3%, 0.5%
-(N = 7) of the mean radiance over the blob (mean absolute difference). With ``g > 0``
+(N = 7) of the mean radiance over the blob (mean absolute difference; measured with
+the source taken linear in distance, before the ``τ``-linear form moved the blob's
+bounce light by under 4%: `experiments/bench_bounces.py` has both clouds' figures with
+it). With ``g > 0``
 a run pays two dense sweeps (``t`` and ``t*``) before the bounces and one more render
 pass (the diffuse part's isotropic one).
 
@@ -94,7 +97,10 @@ distance-linear one at 16^3 (max 7.3% against 4.9%), both converging (2.3% / 1.5
 sweep's form: it is the approximation's). At small N the approximation is too bright
 because N counts the reduced medium's isotropic events (the forward part and the
 reduced legs carry paths of more true events than ``max_depth`` allows); by N = 8 that
-is gone and what remains is the similarity relation's own error.
+is gone and what remains is the similarity relation's own error. HG g = -0.3 (bounces
+2..N isotropic, single scattering exact HG): +6.5%, +6.8%, +2.5% at N = 2 and +6.5%,
++6.3%, +6.7% at N = 8 (the backward phase sends less light deeper than the isotropic
+one assumes).
 """
 
 from __future__ import annotations

@@ -16,10 +16,12 @@ Conventions, each pinned by one test (see shfit/mitsuba.py's docstring):
   `test_sun_agreement`, the same invariant as `test_agreement`;
 - multiple scattering, ``max_depth = N + 1`` against our single scattering plus the
   dense grid's bounces 2..N: `test_multiple_scattering_agreement` (N = 2, 8; isotropic),
-  `test_multiple_scattering_hg_agreement` (N = 2, 8; HG g = 0.6 by the similarity
-  relation) and `test_multiple_scattering_cloud_agreement` (the procedural and the
-  Disney cloud: N = 2 and 8 at g = 0, N = 8 at g = 0.6), the last two at 16^3 with stated, measured
-  allowances for the bounces (`BOUNCE_GRID_ALLOWANCE`, `SIMILARITY_ALLOWANCE`).
+  `test_multiple_scattering_hg_agreement` (N = 2, 8 at HG g = 0.6 by the similarity
+  relation; N = 8 at g = -0.3 with isotropic bounces) and
+  `test_multiple_scattering_cloud_agreement` (the procedural and the Disney cloud:
+  N = 2 and 8 at g = 0, N = 8 at g = 0.6), the last two at 16^3 with stated, measured
+  allowances for the bounces (`BOUNCE_GRID_ALLOWANCE`, `SIMILARITY_ALLOWANCE`,
+  `NEGATIVE_G_ALLOWANCE`).
 
 **The agreement invariant** (`test_agreement`). Mitsuba renders ``SEEDS`` independent
 images of ``SPP`` samples each; per pixel and channel we take their mean ``m`` and
@@ -515,6 +517,11 @@ BOUNCE_GRID_ALLOWANCE = (0.0, 0.053)
 #: measured, not tested). Sensitivity: leaving the bounces out is -65% (N = 2, blob) and
 #: -96% to -115% (N = 8) of our bounce light in the global check.
 SIMILARITY_ALLOWANCE = {2: (0.16, 0.435), 8: (0.11, 0.185)}
+#: HG g < 0: bounces 2..N with the isotropic phase in the medium as it is (no negative
+#: forward peak), single scattering exact HG; measured the same way at g = -0.3: global
+#: N = 2 +6.5% (blob), +6.8% (sphere_cloud), +2.5% (wdas_cloud); N = 8 +6.5%, +6.3%,
+#: +6.7%; per pixel at most 0.026. Sensitivity: leaving the bounces out is -93% to -98%.
+NEGATIVE_G_ALLOWANCE = (0.033, 0.085)
 
 
 def _ms_extra(vol, env, sun, bounces, g):
@@ -557,19 +564,21 @@ def _ms_agree(scene, g, bounces, tmp_path):
 
     vol = MS_SCENES[scene]()
     env, sun = _sky(sun=False), Sun(SUN_DIR, SUN_IRRADIANCE)
-    allowance = SIMILARITY_ALLOWANCE[bounces] if g > 0 else BOUNCE_GRID_ALLOWANCE
+    allowance = (SIMILARITY_ALLOWANCE[bounces] if g > 0 else
+                 NEGATIVE_G_ALLOWANCE if g < 0 else BOUNCE_GRID_ALLOWANCE)
     return _agree(f"ms_{scene}_{g}_{bounces}", vol, env, _camera(MS_SMALL), tmp_path,
                   extra=_ms_extra(vol, env, sun, bounces, g), max_depth=bounces + 1,
                   allowance=allowance, phase_g=g, sun=sun)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("bounces", [2, 8])
-def test_multiple_scattering_hg_agreement(bounces, tmp_path):
-    """HG g = 0.6, albedo 0.99, the sky and a direct sun behind the blob: our exact
-    single scattering plus the similarity relation's bounces 2..N against ``volpath``
-    with ``max_depth = N + 1``, with `SIMILARITY_ALLOWANCE` (its sensitivity there)."""
-    _ms_agree("gaussian_blob", 0.6, bounces, tmp_path)
+@pytest.mark.parametrize(("g", "bounces"), [(0.6, 2), (0.6, 8), (-0.3, 8)])
+def test_multiple_scattering_hg_agreement(g, bounces, tmp_path):
+    """HG, albedo 0.99, the sky and a direct sun behind the blob: our exact single
+    scattering plus bounces 2..N against ``volpath`` with ``max_depth = N + 1``; g = 0.6
+    by the similarity relation (`SIMILARITY_ALLOWANCE`, its sensitivity there), g = -0.3
+    with isotropic bounces (`NEGATIVE_G_ALLOWANCE`)."""
+    _ms_agree("gaussian_blob", g, bounces, tmp_path)
 
 
 @pytest.mark.slow

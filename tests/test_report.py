@@ -176,6 +176,12 @@ def test_stale_only_when_a_measured_module_changed(report, tmp_path, capsys):
     f = flags(_render_json(_machine(one)))
     assert "stale" in f and "shfit/b.py" in f and "shfit/a.py" not in f
     assert flags(_render_json(_machine(five))) == ""  # measured after the change
+    # A docstring and a comment change, the code does not: still fresh; code: stale.
+    _change(tmp_path, "shfit/b.py", '"""The b module."""\n# x is two\nx = 2\n', "doc: b")
+    assert flags(_render_json(_machine(five))) == ""
+    _change(tmp_path, "shfit/b.py", '"""The b module."""\nx = 3\n', "code: b")
+    assert "shfit/b.py" in flags(_render_json(_machine(five)))
+    _change(tmp_path, "shfit/b.py", "x = 2\n", "back: b")
     # Through _common's package import: stale.
     _change(tmp_path, "shfit/c.py", "C = 2\n", "six: c")
     assert "shfit/c.py" in flags(_render_json(_machine(five)))
