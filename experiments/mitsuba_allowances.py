@@ -2,7 +2,8 @@
 plus the dense grid's bounces 2..N against long Mitsuba 3 runs (issue 14).
 
 Run:  python experiments/mitsuba_allowances.py [--quick] [--spp 256] [--seeds 16]
-                                              [--g 0,0.6,-0.3]
+                                              [--g 0,0.6,-0.3] [--scenes ...]
+                                              [--bounces 2,8] [--grid N]
 Out:  experiments/results/mitsuba_allowances.json (``--quick``: ``_quick.json``) and a
       printed table.
 
@@ -28,7 +29,10 @@ g = -0.3 (``--g``, not in the tests): bounces 2..N with the isotropic phase in t
 as it is (`shfit.multiscatter`: no negative forward peak), the stated approximation's
 measured error.
 
-``--quick``: the blob only, 16 x 64 spp.
+``--quick``: the blob only, 16 x 64 spp. ``--grid N``: the bounce grid at ``N`` nodes a
+side instead of the volume's 16 (its convergence; written to
+``mitsuba_allowances_grid<N>.json``, which the tests do not read), e.g. ``--scenes
+sphere_cloud --g 0 --bounces 2 --grid 32``.
 """
 
 from __future__ import annotations
@@ -50,7 +54,8 @@ PASS_QUANTILE = 97.0
 BOUNCE_FLOOR = 0.05
 
 
-def measure(tm, scene: str, g: float, bounces: int, seeds: int, spp: int) -> dict:
+def measure(tm, scene: str, g: float, bounces: int, seeds: int, spp: int,
+            grid: int | None = None) -> dict:
     from shfit import mitsuba as sm
     from shfit.sun import Sun
 
@@ -58,7 +63,7 @@ def measure(tm, scene: str, g: float, bounces: int, seeds: int, spp: int) -> dic
     env, sun = tm._sky(sun=False), Sun(tm.SUN_DIR, tm.SUN_IRRADIANCE)
     cam = tm._camera(tm.MS_SMALL)
     t0 = time.perf_counter()
-    ours, fine, bl = tm._ours(vol, env, cam, tm._ms_extra(vol, env, sun, bounces, g),
+    ours, fine, bl = tm._ours(vol, env, cam, tm._ms_extra(vol, env, sun, bounces, g, grid),
                               phase_g=g, sun=sun)
     t1 = time.perf_counter()
     s = np.asarray(sm.render_mitsuba_seeds(vol, env, cam, spp=spp, seeds=range(seeds),
@@ -77,6 +82,7 @@ def measure(tm, scene: str, g: float, bounces: int, seeds: int, spp: int) -> dic
     a = np.maximum(need - b0, 0.0) / B
     return {
         "scene": scene, "g": g, "bounces": bounces, "seeds": seeds, "spp": spp,
+        "grid": grid or list(vol.shape),
         "global": float(np.sum(diff[covered])) / total_bl,
         "global_se": float(np.sqrt(np.sum(se[covered] ** 2))) / total_bl,
         "per_pixel": float(np.percentile(a[covered], PASS_QUANTILE)),
@@ -92,12 +98,16 @@ def main(argv=None) -> int:
     ap.add_argument("--spp", type=int, default=None)
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--g", default="0,0.6,-0.3", help="HG g values (comma list)")
+    ap.add_argument("--scenes", default=None, help="comma list (default: all three)")
+    ap.add_argument("--bounces", default="2,8", help="N values (comma list)")
+    ap.add_argument("--grid", type=int, default=None, help="bounce grid nodes a side")
     args = ap.parse_args(argv)
     import test_mitsuba as tm
 
     facts = C.machine_facts()
     spp = args.spp or (64 if args.quick else 256)
-    scenes = ["gaussian_blob"] if args.quick else list(tm.MS_SCENES)
+    scenes = (args.scenes.split(",") if args.scenes else
+              ["gaussian_blob"] if args.quick else list(tm.MS_SCENES))
     rows = []
     for scene in scenes:
         try:
@@ -106,8 +116,8 @@ def main(argv=None) -> int:
             C.log(f"{scene}: skipped ({type(e).__name__}: {e})")
             continue
         for g in (float(x) for x in args.g.split(",")):
-            for n in (2, 8):
-                r = measure(tm, scene, g, n, args.seeds, spp)
+            for n in (int(x) for x in args.bounces.split(",")):
+                r = measure(tm, scene, g, n, args.seeds, spp, args.grid)
                 rows.append(r)
                 C.log(f"{scene:14s} g={g:<4} N={n}: global {r['global']:+.4f} "
                       f"(se {r['global_se']:.4f}), per pixel {r['per_pixel']:.3f}, "
@@ -115,7 +125,8 @@ def main(argv=None) -> int:
                       f"[{r['ours_s']:.0f} s + Mitsuba {r['mitsuba_s']:.0f} s]")
     out = {"machine": C.finish_facts(facts), "pass_quantile": PASS_QUANTILE,
            "bounce_floor": BOUNCE_FLOOR, "rows": rows}
-    path = C.results_path("mitsuba_allowances", args.quick)
+    name = "mitsuba_allowances" + (f"_grid{args.grid}" if args.grid else "")
+    path = C.results_path(name, args.quick)
     C.write_json(path, out)
     C.log(f"wrote {path}")
     return 0

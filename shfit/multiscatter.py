@@ -86,10 +86,12 @@ pixels, albedo 0.99, sky and direct sun; the summed difference over the covered 
 as a fraction of our bounces' light, Mitsuba's standard error 0.2-0.4% of it).
 Isotropic: N = 2 Gaussian blob -0.8%, sphere_cloud -3.6%, Disney cloud -4.2%; N = 8
 -2.2%, -4.1%, -3.0%. With the source ``σ_s t`` sampled at the nodes and taken linear in
-distance (the sweep before) the clouds' N = 2 was -44% and -21%, converging at first
-order (-25% at 24^3, -16% at 32^3); with ``τ``-linear transfer the sphere_cloud's N = 2
-(16 x 16 spp) is -7.3% / -7.7% / -7.3% at 16^3 / 24^3 / 32^3: what remains does not
-shrink with the grid spacing. On the homogeneous ball (optically thin per cell,
+distance (the sweep before, b1a37be) the clouds' N = 2 (procedural / Disney) was
+-39% / -11% at a 16^3 grid, -10% / -6.8% at 24^3, -6.7% / -5.3% at 32^3 (first order);
+with ``τ``-linear transfer -3.6% / -4.2%, -4.0% / -4.2%, -3.6% / -4.1%: what remains
+does not shrink with the grid spacing (`experiments/mitsuba_allowances.py --scenes
+sphere_cloud,wdas_cloud --g 0 --bounces 2 --grid N`; the old sweep with ``PYTHONPATH``
+at a worktree of b1a37be). On the homogeneous ball (optically thin per cell,
 tests/test_multiscatter.py) the ``τ``-linear form is 2 points worse than the
 distance-linear one at 16^3 (max 7.3% against 4.9%), both converging (2.3% / 1.5% at
 32^3). HG g = 0.6 by the similarity relation, N = 8: -14.8% (blob), +4.1%

@@ -506,7 +506,7 @@ MS_SMALL_DIRECTIONS = 64
 #: transfer linear in optical depth over a segment): global N = 2 -0.8% (blob), -3.6%
 #: (sphere_cloud), -4.2% (wdas_cloud); N = 8 -2.2%, -4.1%, -3.0%; per pixel 0 (every
 #: case passes 97% of its pixels on the reference's own budget). Before the sweep took
-#: the transfer linear in optical depth, N = 2 was -44% / -21% on the clouds.
+#: the transfer linear in optical depth, N = 2 was -39% / -11% on the clouds.
 BOUNCE_GRID_ALLOWANCE = (0.0, 0.053)
 #: The similarity relation (`shfit.multiscatter`: HG bounces 2..N in the reduced medium,
 #: the forward part shaded with HG), g = 0.6, grid error included. N = 8: global -14.8%
@@ -524,17 +524,17 @@ SIMILARITY_ALLOWANCE = {2: (0.16, 0.435), 8: (0.11, 0.185)}
 NEGATIVE_G_ALLOWANCE = (0.033, 0.085)
 
 
-def _ms_extra(vol, env, sun, bounces, g):
-    """Our bounces 2..N (`shfit.multiscatter.bounces_transfer` on the volume's own grid)
-    as `_agree`'s ``extra``: the diffuse part shaded isotropically, the forward part
-    (g > 0) with HG."""
+def _ms_extra(vol, env, sun, bounces, g, grid=None):
+    """Our bounces 2..N (`shfit.multiscatter.bounces_transfer` on the volume's own grid,
+    or ``grid`` nodes a side) as `_agree`'s ``extra``: the diffuse part shaded
+    isotropically, the forward part (g > 0) with HG."""
     import jax.numpy as jnp
 
     from shfit.lighting import project_sh
     from shfit.multiscatter import bounces_transfer, ms_image
 
-    b = bounces_transfer(vol, vol.shape, 4, bounces, phase_g=g, sun_dir=sun.direction,
-                         directions=MS_SMALL_DIRECTIONS)
+    b = bounces_transfer(vol, vol.shape if grid is None else grid, 4, bounces, phase_g=g,
+                         sun_dir=sun.direction, directions=MS_SMALL_DIRECTIONS)
     l = jnp.asarray(project_sh(env, 4))
 
     def extra(camera):

@@ -217,9 +217,10 @@ def _radial_solve(R, sigma, albedo, radii, bounces, n_mu=48, n_s=400, n_r=200):
 #: transfer taken linear in optical depth over a segment (`shfit.multiscatter`, the sweep)
 #: overestimates at the ball's partly filled edge voxels; the source ``σ_s t`` taken
 #: linear in distance measured 4.9e-2, 4.3e-2, 2.5e-2 here but misses the sub-cell skin
-#: of optically thick clouds (tests/test_mitsuba.py: -44% against -7% of the bounce light
-#: at N = 2). The tolerance is the largest measured error plus 25%. Sensitivity: this grid (albedo
-#: 0.8) against the radial solve at albedo 0.7 is off by 23%, 37%, 53%.
+#: of optically thick clouds (tests/test_mitsuba.py: -39% against -3.6% of the
+#: procedural cloud's bounce light at N = 2). The tolerance is the largest measured error
+#: plus 25%. Sensitivity: this grid (albedo 0.8) against the radial solve at albedo 0.7
+#: is off by 23%, 37%, 53%.
 BALL_TOL = 9e-2
 
 
