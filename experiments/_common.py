@@ -77,6 +77,20 @@ REPEATS = 5
 TARGETS = dict(storage_ratio=1000.0, precompute_vs_naive=50.0, precompute_vs_sweep=10.0,
                render_vs_dense=4.0, render_vs_bare_max=1.25, flip_vs_exact_max=2.0,
                relight_vs_mitsuba=100.0)
+#: Issue 11's targets for fitted fields (bench_paper and bench_speed_error): at FLIP <=
+#: ``flip_at``, storage >= ``storage_ratio`` x less than the dense grid of equal FLIP,
+#: precompute <= ``precompute_vs_dense_max`` x its swept build, best FLIP <=
+#: ``flip_vs_exact_max`` x exact SH's, a Tucker render <= ``render_vs_bare_max`` x the
+#: bare march.
+FIELD_TARGETS = dict(flip_at=0.010, storage_ratio=20.0, flip_vs_exact_max=1.5,
+                     precompute_vs_dense_max=1.5, render_vs_bare_max=1.25)
+#: Tucker fields (float16 storage): ranks ``[r_x, r_y, r_z, r_sh]`` and the swept grid
+#: they factorise (nodes on the long axis); from samples, the grid of their factors.
+TUCKER_DTYPE = "float16"
+TUCKER_RANKS = ((8, 8, 8, 6), (12, 12, 12, 8))
+TUCKER_RANKS_QUICK = ((6, 6, 6, 4),)
+TUCKER_GRID, TUCKER_GRID_QUICK = 64, 16
+TUCKER_SAMPLE_GRID, TUCKER_SAMPLE_GRID_QUICK = 32, 12
 
 
 # --------------------------------------------------------------------------------------

@@ -42,7 +42,18 @@ Methods, all in one run on the same machine, same view, same renderer:
     (`WEIGHTS`, `shfit.weights`: sigma_t times the transmittance averaged over 12 views)
     beside the unweighted fit (``weight_pairs``, side by side in the table).
 
-  Precompute = sample placement + exact SH at the samples + the weights + the fit.
+- issue 11's fields at the probe count, each unweighted and ``+views`` (a weighted fit
+  also takes ``[fit] channel_weights = "light"``, which changes these fields only):
+  ``octree@count/placement`` (`shfit.octree`: the local model's cells refined by the
+  held-out weighted residual) and ``tucker_samples@count/placement`` (Tucker fitted
+  straight from the samples on a `TUCKER_SAMPLE_GRID`-node grid, rank the last of
+  `TUCKER_RANKS`), both at the local model's best placement; ``tucker@<rank>`` at each of
+  `TUCKER_RANKS` (`shfit.tucker`: HOSVD and weighted ALS of the SH grid swept at
+  `TUCKER_GRID` nodes on the long axis). Tucker fields are stored in float16
+  (`TUCKER_DTYPE`), the others in float32.
+
+  Precompute = sample placement + exact SH at the samples + the weights + the fit; for
+  ``tucker@<rank>``, the grid's sweep (timed once, counted in each) + the factorisation.
 
 Timing (`_common.timed`): compile time is JAX's own compile events during the first
 call (jax.monitoring) and is reported apart; render times are the median of
@@ -88,7 +99,14 @@ Ratios. Each row gets ratios to the config's dense grid (``[dense] resolution``)
   ``dense_matching_fit`` (for each fit, the smallest grid with FLIP <= the fit's).
 
 A target at equal FLIP is reached only by the interpolated figure (``measured``), the
-best discrete ratio is recorded beside it (``discrete``).
+best discrete ratio is recorded beside it (``discrete``). Issue 7's targets (`TARGETS`,
+the paper's ratios) and issue 11's (`FIELD_TARGETS`: at FLIP <= 0.010, storage >= 20x,
+precompute <= 1.5x the swept build of equal FLIP, best FLIP <= 1.5x exact SH's, a Tucker
+render <= 1.25x the bare march) are each a table per scene.
+
+Resuming: the JSON is written after each scene (``complete`` false until the last); a
+run of the same commit (clean) and arguments started again reuses the scenes the
+interrupted one finished (``resumed`` in the JSON); ``--fresh`` measures them again.
 
 No timed assertions: the script measures and reports; the targets table states each
 ratio and whether it reaches the target.
@@ -97,6 +115,7 @@ ratio and whether it reaches the target.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import time
 from pathlib import Path
@@ -104,9 +123,17 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 from _common import (
+    FIELD_TARGETS,
     REPEATS,
     RESULTS,
     TARGETS,
+    TUCKER_DTYPE,
+    TUCKER_GRID,
+    TUCKER_GRID_QUICK,
+    TUCKER_RANKS,
+    TUCKER_RANKS_QUICK,
+    TUCKER_SAMPLE_GRID,
+    TUCKER_SAMPLE_GRID_QUICK,
     WDAS,
     BenchScene,
     exact_images,
@@ -129,10 +156,11 @@ from _common import (
 
 from shfit import metrics, render
 from shfit.config import config_from_dict, config_to_dict, load_config
-from shfit.dense import dense_field, grid_points
+from shfit.dense import dense_field, dense_grid_sweep, grid_points
 from shfit.experiment import fit_model
 from shfit.sampling import density_samples
 from shfit.sh import sphere_rule
+from shfit.tucker import grid_shape
 from shfit.visibility import count_lookups, transfer_at
 
 ROOT = RESULTS.parents[1]
@@ -152,6 +180,12 @@ PLACEMENTS = ("density",)
 #: sigma_t times the transmittance averaged over 12 views around the volume.
 WEIGHTS = ("none", "views")
 SCENES = ("paper", "wdas", "smoke")
+#: Fitted models (``--models``): the paper's global cubic, the local partition of unity
+#: and MLS on the sample-count ladder; the octree, Tucker from samples and Tucker
+#: factorised from the swept grid (issue 11's fields) at the probe count, the last at
+#: `TUCKER_RANKS` instead of a count.
+MODELS = ("global", "local", "mls", "octree", "tucker", "tucker_samples")
+LADDER_MODELS = ("global", "local", "mls")
 #: OpenVDB's smoke plume (half floats, Houdini y-up), never committed; skipped when absent.
 SMOKE = WDAS.parent / "smoke1.vdb"
 #: Overrides of `configs/wdas_cloud.toml` that make it the smoke scene: the file, its up
@@ -194,10 +228,12 @@ def grid_res(volume, longest: int) -> tuple[int, int, int]:
 # One scene
 
 
-def fit_name(model: str, n: int, strategy: str, weights: str) -> str:
-    """``model@n``, with ``/strategy`` unless the paper's placement and ``+weights``
-    unless unweighted."""
-    return (f"{model}@{n}" + ("" if strategy == PAPER_PLACEMENT else f"/{strategy}")
+def fit_name(model: str, n, strategy: str | None, weights: str, rank=None) -> str:
+    """``model@n``, with ``/strategy`` unless the paper's placement (or none: Tucker from
+    the grid) and ``+weights`` unless unweighted; Tucker from the grid is
+    ``tucker@<rank>`` (``tucker@8x8x8x6``)."""
+    head = "x".join(map(str, rank)) if model == "tucker" else n
+    return (f"{model}@{head}" + ("" if strategy in (None, PAPER_PLACEMENT) else f"/{strategy}")
             + ("" if weights == "none" else f"+{weights}"))
 
 
@@ -303,25 +339,62 @@ def bench_scene(sc: BenchScene, a) -> dict:
             samples[strategy, n] = (*t.result, t.median_s, t.compile_s)
         return samples[strategy, n]
 
-    def fitted(model, n, strategy, weights):
-        name = fit_name(model, n, strategy, weights)
+    tucker_grid: dict = {}
+
+    def swept_grid():
+        """The SH grid Tucker factorises (`a.tucker_grid` nodes on the long axis), swept
+        once and timed: ``(grid, seconds, compile_s)``, counted in each Tucker field's
+        precompute."""
+        if not tucker_grid:
+            res = grid_shape(v.bbox_min, v.bbox_max, a.tucker_grid)
+            t = timed(lambda: dense_grid_sweep(v, res, sc.bands, **sc.tkw), repeats=0)
+            tucker_grid.update(grid=t.result, s=t.median_s, c=t.compile_s, res=list(res))
+            log(f"tucker grid {res}: swept in {t.median_s:.2f} s (compile {t.compile_s:.1f})")
+        return tucker_grid["grid"], tucker_grid["s"], tucker_grid["c"]
+
+    def fitted(model, n, strategy, weights, rank=None):
+        """Fit, render (its first call: the image scored) and record one field. A
+        weighted fit (``weights`` not ``"none"``) takes the light's channel weights too
+        (``[fit] channel_weights = "light"``: it changes the octree's refinement and the
+        Tucker fields only; the per-channel fits of the others do not depend on it)."""
+        name = fit_name(model, n, strategy, weights, rank)
         if name in rows:
             return name
-        pts, vals, s_s, s_c = sample_set(strategy, n)
-        cfg = _with_fit(sc.cfg, weights=weights)
+        fitc = dict(weights=weights,
+                    channel_weights="uniform" if weights == "none" else "light")
+        if model in ("tucker", "tucker_samples"):
+            fitc.update(rank=list(rank), storage_dtype=TUCKER_DTYPE,
+                        grid_resolution=a.tucker_grid if model == "tucker"
+                        else a.tucker_sample_grid)
+        cfg = _with_fit(sc.cfg, **fitc)
+        if model == "tucker":  # from the swept grid: no samples
+            grid, s_s, s_c = swept_grid()
+            pts = vals = None
+        else:
+            grid = None
+            pts, vals, s_s, s_c = sample_set(strategy, n)
         t = timed(lambda: fit_model(model, cfg, pts, vals, v, camera=sc.cam,
-                                    light_sh=sc.light_sh), repeats=0)
+                                    light_sh=sc.light_sh, grid=grid), repeats=0)
         field, f_s, f_c = t.result, t.median_s, t.compile_s
         image_of(name, field)
         cond = getattr(field, "cond", None)
-        rows[name] = dict(kind="fitted", model=model, samples=int(n), strategy=strategy,
-                          weights=weights,
+        rows[name] = dict(kind="fitted", model=model,
+                          samples=None if model == "tucker" else int(n), strategy=strategy,
+                          weights=weights, twin=fit_name(model, n, strategy, "none", rank),
                           degree={"global": cfg.fit.degree, "local": cfg.fit.local_degree,
-                                  "mls": cfg.fit.mls_degree}[model],
+                                  "octree": cfg.fit.local_degree,
+                                  "mls": cfg.fit.mls_degree}.get(model),
+                          rank=None if rank is None else list(rank),
+                          grid_nodes=cfg.fit.grid_resolution if rank is not None else None,
+                          storage_dtype=cfg.fit.storage_dtype,
                           storage_bytes=int(field.storage_bytes),
-                          precompute_s=s_s + f_s, sampling_s=s_s, fit_s=f_s,
+                          precompute_s=s_s + f_s, fit_s=f_s,
+                          **({"grid_s": s_s, "grid": tucker_grid["res"]} if model == "tucker"
+                             else {"sampling_s": s_s}),
                           precompute_compile_s=s_c + f_c, field_rel_rms=ferr(field),
                           cond=None if cond is None else float(np.max(np.asarray(cond))))
+        if hasattr(field, "n_cells"):  # the octree's leaves
+            rows[name]["cells"] = int(field.n_cells)
         # FLIP now (for the best placement); the row's full image error comes at the end.
         rows[name]["image"] = image_error(err_img[name], err_img["reference"])
         log(f"{name}: {fmt_bytes(field.storage_bytes)}, precompute {s_s + f_s:.2f} s, "
@@ -331,11 +404,12 @@ def bench_scene(sc: BenchScene, a) -> dict:
     def counts_of(model):
         return a.mls_counts if model == "mls" else a.counts
 
-    for model in a.models:
+    ladder = [m for m in a.models if m in LADDER_MODELS]
+    for model in ladder:
         for n in counts_of(model):
             fitted(model, n, PAPER_PLACEMENT, "none")
     placement = {}
-    for model in a.models:
+    for model in ladder:
         n = a.placement_count if a.placement_count in counts_of(model) else \
             counts_of(model)[0]
         cand = {PAPER_PLACEMENT: fit_name(model, n, PAPER_PLACEMENT, "none")}
@@ -348,12 +422,27 @@ def bench_scene(sc: BenchScene, a) -> dict:
             + ", ".join(f"{k} {f:.4f}" for k, f in placement[model]["flip"].items()) + ")")
         for m in counts_of(model):
             fitted(model, m, best, "none")
-    for model in a.models:
+    for model in ladder:
         for strategy in dict.fromkeys((PAPER_PLACEMENT, placement[model]["best"])):
             for n in counts_of(model):
                 if n in a.weight_counts:
                     for w in a.weights:
                         fitted(model, n, strategy, w)
+    # Issue 11's fields at the probe count, each unweighted and with each of `a.weights`:
+    # the octree (the local model's cells refined by the held-out weighted residual) and
+    # Tucker fitted straight from the samples, both at the local model's best placement;
+    # Tucker factorised from the swept grid (`swept_grid`, its sweep in the precompute)
+    # at each of `a.tucker_ranks`, stored in float16 as the Tucker samples' field.
+    local_best = placement.get("local", {}).get("best", PLACEMENTS[0])
+    for w in a.weights:
+        if "octree" in a.models:
+            fitted("octree", a.placement_count, local_best, w)
+        if "tucker_samples" in a.models:
+            fitted("tucker_samples", a.placement_count, local_best, w,
+                   rank=a.tucker_ranks[-1])
+        if "tucker" in a.models:
+            for rank in a.tucker_ranks:
+                fitted("tucker", None, None, w, rank=rank)
 
     # Renders: every field and the bare march, their repeats interleaved (a burst of
     # load on the shared machine hits all of them), at the size the errors are measured.
@@ -383,7 +472,9 @@ def bench_scene(sc: BenchScene, a) -> dict:
     return dict(scene=sc.facts(), dense_baseline=base, rows=rows,
                 timed_size=a.size, error_size=a.size, equal_error=eq,
                 placement=placement, weight_pairs=weight_pairs(rows, eq),
-                targets=targets(rows, eq), wall_s=time.perf_counter() - t_scene)
+                targets=targets(rows, eq), field_targets=field_targets(rows, eq),
+                tucker_grid=tucker_grid.get("res"),
+                wall_s=time.perf_counter() - t_scene)
 
 
 # --------------------------------------------------------------------------------------
@@ -517,7 +608,7 @@ def weight_pairs(rows, eq) -> list[dict]:
     for k, r in rows.items():
         if r["kind"] != "fitted" or r.get("weights", "none") == "none":
             continue
-        twin = fit_name(r["model"], r["samples"], r["strategy"], "none")
+        twin = r.get("twin") or fit_name(r["model"], r["samples"], r["strategy"], "none")
         u = rows.get(twin)
         if u is None:
             continue
@@ -618,6 +709,71 @@ def targets(rows, eq) -> list[dict]:
                         target="image error: best fitted FLIP / exact-SH FLIP", pair=kf,
                         want=f"<= {TARGETS['flip_vs_exact_max']:g}x", measured=v,
                         reached=None if v is None else bool(v <= TARGETS["flip_vs_exact_max"])))
+    return out
+
+
+def field_targets(rows, eq) -> list[dict]:
+    """Issue 11's targets (`FIELD_TARGETS`) from this scene's rows: a field at FLIP <=
+    ``flip_at``; the largest storage ratio at equal FLIP (the dense front interpolated)
+    among the fields at that FLIP (among all the front brackets when none is), a field
+    finer than the finest grid counting with the finest grid's storage (a lower bound);
+    that field's precompute against the swept dense build of equal FLIP; the best FLIP
+    against exact SH's; the fastest Tucker render against the bare march."""
+    T = FIELD_TARGETS
+    fits = {k: r for k, r in rows.items() if r["kind"] == "fitted" and _flip(r) is not None}
+    if not fits:
+        return []
+    out = []
+    best = min(fits, key=lambda k: _flip(fits[k]))
+    ok = [k for k in fits if _flip(fits[k]) <= T["flip_at"]]
+    out.append(dict(key="flip_at", target=f"best field FLIP ({len(ok)} fields at <= "
+                                          f"{T['flip_at']:g})",
+                    want=f"<= {T['flip_at']:g}", measured=_flip(fits[best]), pair=best,
+                    reached=bool(ok)))
+    sweeps = {k: r for k, r in rows.items() if r["kind"] == "dense" and r["build"] == "sweep"}
+    front = dense_front(sweeps)
+    cand = []
+    for e in eq["dense_matching_fit"]:
+        ip = e.get("interp") or {}
+        f = fits.get(e["fit"])
+        if f is None:
+            continue
+        if ip.get("bracketed"):
+            cand.append((e["fit"], ip["storage_bytes"], ip["sweep_s"], False))
+        elif ip.get("side") == "below" and front:  # finer than every grid: a lower bound
+            g = sweeps[front[-1]]
+            cand.append((e["fit"], g["storage_bytes"], g["precompute_s"], True))
+    pool = [c for c in cand if _flip(fits[c[0]]) <= T["flip_at"]] or \
+        [c for c in cand if not c[3]]
+    if pool:
+        k, d_bytes, d_s, lower = max(pool, key=lambda c: c[1] / fits[c[0]]["storage_bytes"])
+        f = fits[k]
+        at = _flip(f) <= T["flip_at"]
+        v = ratio(d_bytes, f["storage_bytes"])
+        note = ("" if at else f"; none at <= {T['flip_at']:g}") + (
+            "; finer than every grid: a lower bound" if lower else "")
+        out.append(dict(key="storage", target=f"storage: dense at equal FLIP / field (FLIP "
+                                               f"{_flip(f):.4f}{note})",
+                        want=f">= {T['storage_ratio']:g}x", measured=v, pair=k,
+                        reached=bool(at and v >= T["storage_ratio"])))
+        pv = ratio(f["precompute_s"], d_s)
+        out.append(dict(key="precompute", target="precompute: that field / swept dense at "
+                                                 "equal FLIP" + (" (an upper bound)"
+                                                                 if lower else ""),
+                        want=f"<= {T['precompute_vs_dense_max']:g}x", measured=pv, pair=k,
+                        reached=bool(at and pv is not None
+                                     and pv <= T["precompute_vs_dense_max"])))
+    v = ratio(_flip(fits[best]), _flip(rows["exact_sh"]))
+    out.append(dict(key="flip_exact", target="best field FLIP / exact-SH FLIP", pair=best,
+                    want=f"<= {T['flip_vs_exact_max']:g}x", measured=v,
+                    reached=None if v is None else bool(v <= T["flip_vs_exact_max"])))
+    tk = [k for k, r in fits.items() if r["model"] == "tucker" and r.get("render_vs_bare")]
+    if tk:
+        k = min(tk, key=lambda k: fits[k]["render_vs_bare"])
+        out.append(dict(key="render_bare", target="render: fastest Tucker field / bare march",
+                        pair=k, want=f"<= {T['render_vs_bare_max']:g}x",
+                        measured=fits[k]["render_vs_bare"],
+                        reached=bool(fits[k]["render_vs_bare"] <= T["render_vs_bare_max"])))
     return out
 
 
@@ -738,10 +894,23 @@ def scene_markdown(res: dict, a) -> str:
           "|---|---|---:|---|---|---:|---|"]
     for t in res["targets"]:
         L.append(f"| {t['target']} | {t['want']} | {fnum(t['measured'], '.3g')} |"
-                 f" {'yes' if t['reached'] else ('no' if t['reached'] is False else '-')} |"
+                 f" {_yes(t['reached'])} |"
                  f" {t.get('pair') or '-'} | {fnum(t.get('discrete'), '.3g')} |"
                  f" {t.get('discrete_pair') or '-'} |")
+    ft = res.get("field_targets") or []
+    if ft:
+        L += ["", "**Issue 11's targets** (fitted fields; at FLIP <= "
+              f"{FIELD_TARGETS['flip_at']:g} where a field reaches it; the dense front "
+              "interpolated log-log):", "",
+              "| target | want | measured | reached | field |", "|---|---|---:|---|---|"]
+        for t in ft:
+            L.append(f"| {t['target']} | {t['want']} | {fnum(t['measured'], '.3g')} |"
+                     f" {_yes(t['reached'])} | {t.get('pair') or '-'} |")
     return "\n".join(L)
+
+
+def _yes(reached) -> str:
+    return "yes" if reached else ("no" if reached is False else "-")
 
 
 def _compile(r):
@@ -840,14 +1009,17 @@ def main(argv=None):
                         "extrapolate (4000; 0 quick: every naive build extrapolated)")
     p.add_argument("--naive-sample", type=int,
                    help="nodes the naive build is timed on when extrapolated (2048; 256 quick)")
-    p.add_argument("--models", default="global,local,mls",
-                   help="fitted models, a comma list of global, local, mls (default all)")
+    p.add_argument("--models", default=",".join(MODELS),
+                   help=f"fitted models, a comma list of {', '.join(MODELS)} (default all)")
     p.add_argument("--dense", default=None,
                    help="dense grids' nodes on the long axis, a comma list (default "
                         "5,8,12,20,40 and the config's grid; 5,20 quick)")
     p.add_argument("--out", type=Path, default=None,
                    help="results JSON (default results/bench_paper.json;"
                         " bench_paper_quick.json with --quick)")
+    p.add_argument("--fresh", action="store_true",
+                   help="measure every scene again (default: an interrupted run of the "
+                        "same commit and arguments resumes after its last finished scene)")
     a = p.parse_args(argv)
     q = a.quick
     a.out = a.out or results_path("bench_paper", q)
@@ -860,8 +1032,11 @@ def main(argv=None):
     a.naive_max_nodes = (0 if q else 4000) if a.naive_max_nodes is None else \
         a.naive_max_nodes
     a.models = [m.strip() for m in a.models.split(",") if m.strip()]
-    if not a.models or any(m not in ("global", "local", "mls") for m in a.models):
-        p.error(f"--models: {a.models!r}; expected a comma list of global, local, mls")
+    if not a.models or any(m not in MODELS for m in a.models):
+        p.error(f"--models: {a.models!r}; expected a comma list of {', '.join(MODELS)}")
+    a.tucker_ranks = TUCKER_RANKS_QUICK if q else TUCKER_RANKS
+    a.tucker_grid = TUCKER_GRID_QUICK if q else TUCKER_GRID
+    a.tucker_sample_grid = TUCKER_SAMPLE_GRID_QUICK if q else TUCKER_SAMPLE_GRID
     a.counts = [256] if q else [250, 1000, 4000]
     a.mls_counts = [256] if q else [1000]
     a.placement_count = a.counts[0] if q else 1000
@@ -876,16 +1051,27 @@ def main(argv=None):
         except ValueError:
             p.error(f"--dense {a.dense!r}: expected a comma list of ints")
     t0 = time.perf_counter()
-    result = dict(machine=machine_facts(), quick=q, sizes=sizes, paper=PAPER,
-                  targets=TARGETS, scenes={},
-                  note="one image size per scene for its every time and every error "
-                       "(timed_size = error_size in each scene)")
     a.scenes = a.scenes or ("paper" if q else ",".join(SCENES))
     keys = [k.strip() for k in a.scenes.split(",") if k.strip()]
     for key in keys:
         if key not in SCENES:
             p.error(f"--scenes: unknown scene {key!r}; expected one of {', '.join(SCENES)}")
+    args = dict(scenes=keys, models=a.models, ladder=ladder, own_ladder=own_ladder,
+                sizes=sizes, naive_max_nodes=a.naive_max_nodes, naive_sample=a.naive_sample)
+    result = dict(machine=machine_facts(), quick=q, sizes=sizes, paper=PAPER,
+                  targets=TARGETS, field_targets=FIELD_TARGETS, args=args, scenes={},
+                  complete=False,
+                  note="one image size per scene for its every time and every error "
+                       "(timed_size = error_size in each scene)")
+    done = {} if a.fresh else resumable(a.out, result)
+    if done:
+        log(f"resuming {a.out}: {', '.join(done)} measured by the interrupted run "
+            f"(started {done[next(iter(done))].get('started', '?')}); --fresh to redo them")
+        result["resumed"] = {k: r.get("started") for k, r in done.items()}
     for key in keys:
+        if key in done:
+            result["scenes"][key] = done[key]
+            continue
         cfg = scene_config(key, q)
         if isinstance(cfg, str):
             result["scenes"][key] = dict(skipped=cfg)
@@ -897,7 +1083,9 @@ def main(argv=None):
             a.dense_baseline = max(ladder)
         a.dense = sorted({*ladder, a.dense_baseline})
         sc = BenchScene(cfg, a.size, a.size)
+        started = time.strftime("%Y-%m-%dT%H:%M:%S")
         res = bench_scene(sc, a)
+        res["started"] = started
         stem = a.out.stem.removesuffix("_quick")  # bench_paper_<scene>_fronts[_quick].png
         res["plots"] = front_plots(res, a.out.with_name(
             f"{stem}_{key}_fronts{'_quick' if q else ''}.png"))
@@ -906,12 +1094,30 @@ def main(argv=None):
         result["wall_s"] = time.perf_counter() - t0
         write_json(a.out, result)  # after each scene, so a partial run leaves a record
     result["loadavg_end"] = finish_facts(result["machine"])["loadavg_end"]
-    result["wall_s"] = time.perf_counter() - t0
+    result["wall_s"] = time.perf_counter() - t0 + sum(
+        result["scenes"][k].get("wall_s", 0.0) for k in done)
+    result["complete"] = True
     write_json(a.out, result)
     md = markdown(result, a)
     write_text(a.out.with_suffix(".md"), md + "\n")
     print("\n" + md)
     log(f"\nwrote {a.out} and {a.out.with_suffix('.md')} in {result['wall_s'] / 60:.1f} min")
+
+
+def resumable(out: Path, result: dict) -> dict:
+    """The finished scenes of an interrupted run (``complete`` false) at ``out`` that
+    measured the same commit, clean, with the same arguments as ``result`` (the scenes
+    that can stand in this run), or nothing."""
+    try:
+        prev = json.loads(out.read_text())
+    except (OSError, ValueError):
+        return {}
+    m, pm = result["machine"], prev.get("machine") or {}
+    if (prev.get("complete", True) or m["dirty"] or pm.get("dirty")
+            or pm.get("git") != m["git"] or prev.get("quick") != result["quick"]
+            or prev.get("args") != result["args"]):
+        return {}
+    return {k: r for k, r in (prev.get("scenes") or {}).items() if "rows" in r}
 
 
 def _with_fit(cfg, **fit):

@@ -86,10 +86,18 @@ from pathlib import Path
 
 import numpy as np
 from _common import (
+    FIELD_TARGETS,
     REPEATS,
     RESULTS,
     SMOKE,
     TARGETS,
+    TUCKER_DTYPE,
+    TUCKER_GRID,
+    TUCKER_GRID_QUICK,
+    TUCKER_RANKS,
+    TUCKER_RANKS_QUICK,
+    TUCKER_SAMPLE_GRID,
+    TUCKER_SAMPLE_GRID_QUICK,
     WDAS,
     BenchScene,
     bench_dense,
@@ -141,16 +149,6 @@ PLACEMENTS = ("isosurface", "density")
 #: Dense fronts: nodes on the long axis, down to 5 so that every fit is bracketed.
 DENSE_NODES = (5, 6, 8, 12, 16, 24, 32, 48, 64)
 DENSE_NODES_QUICK = (5, 8, 16, 24)
-#: Tucker fields (float16 storage): ranks ``[r_x, r_y, r_z, r_sh]`` and the swept grid
-#: they factorise (nodes on the long axis); from samples, the grid of their factors.
-TUCKER_DTYPE = "float16"
-TUCKER_RANKS = ((8, 8, 8, 6), (12, 12, 12, 8))
-TUCKER_RANKS_QUICK = ((6, 6, 6, 4),)
-TUCKER_GRID, TUCKER_GRID_QUICK = 64, 16
-TUCKER_SAMPLE_GRID, TUCKER_SAMPLE_GRID_QUICK = 32, 12
-#: Issue 11's targets (each measured in this run; `field_targets`).
-FIELD_TARGETS = dict(flip_at=0.010, storage_ratio=20.0, flip_vs_exact_max=1.5,
-                     precompute_vs_dense_max=1.5, render_vs_bare_max=1.25)
 
 
 def with_overrides(cfg, **sections):
