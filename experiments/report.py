@@ -412,12 +412,19 @@ def _paper_fit(r: dict) -> bool:
 
 
 def _fit_label(r: dict) -> str:
-    extra = [x for x in (None if r.get("strategy", "isosurface") == "isosurface"
+    extra = [x for x in (None if r.get("strategy", "isosurface") in (None, "isosurface")
                          else f"{r['strategy']} placement",
                          None if r.get("weights", "none") == "none"
                          else f"{r['weights']}-weighted") if x]
-    return (f"{r['model']} degree {r.get('degree')}, {r['samples']} samples"
-            + (", " + ", ".join(extra) if extra else ""))
+    if r.get("model") == "tucker":  # from the swept grid: a rank, no samples
+        head = (f"Tucker rank {'x'.join(map(str, r.get('rank') or []))} of the "
+                f"{r.get('grid_nodes')}-node swept grid, {r.get('storage_dtype', 'float32')}")
+    elif r.get("rank"):  # Tucker fitted from the samples
+        head = (f"{r['model']} rank {'x'.join(map(str, r['rank']))}, {r['samples']} samples,"
+                f" {r.get('storage_dtype', 'float32')}")
+    else:
+        head = f"{r['model']} degree {r.get('degree')}, {r['samples']} samples"
+    return head + (", " + ", ".join(extra) if extra else "")
 
 
 def block_paper_table(_name) -> list[str]:
@@ -599,7 +606,41 @@ def block_paper_targets(_name) -> list[str]:
             skipped.append(f"{what} was not run for this result")
     return [*table(hdr, rows, "ll" + "r" * len(scenes)), "", note
             + (" Skipped: " + "; ".join(skipped) + "." if skipped else ""), "",
-            f"Sizes: {_scene_sizes(d)}.", "", source_line("bench_paper", d)]
+            *_field_targets(scenes), f"Sizes: {_scene_sizes(d)}.", "",
+            source_line("bench_paper", d)]
+
+
+#: Issue 11's targets (bench_paper's ``field_targets``), by key, in this order.
+FIELD_TARGET_ROWS = (
+    ("flip_at", "best field FLIP"),
+    ("storage", "storage, dense / field at equal FLIP"),
+    ("precompute", "precompute, that field / swept dense at equal FLIP"),
+    ("flip_exact", "best field FLIP / exact SH"),
+    ("render_bare", "render, fastest Tucker field / bare march"))
+
+
+def _field_targets(scenes) -> list[str]:
+    """Issue 11's targets per scene (each cell: measured, reached, and the field), or
+    nothing for a result that predates them."""
+    have = [(k, s) for k, s in scenes if s.get("field_targets")]
+    if not have:
+        return []
+    by = {k: {t["key"]: t for t in s["field_targets"]} for k, s in have}
+    want = {t["key"]: t["want"] for _, s in have for t in s["field_targets"]}
+
+    def cell(t):
+        if t is None:
+            return "-"
+        v = fnum(t["measured"], ".4f") if t["key"] == "flip_at" else fx(t.get("measured"))
+        return f"{v}, {reached(t.get('reached'))} ({t.get('pair') or '-'})"
+
+    rows = [[what, want.get(key, "-")] + [cell(by[k].get(key)) for k, _ in have]
+            for key, what in FIELD_TARGET_ROWS if key in want]
+    return ["Fitted fields against issue 11's targets (storage and precompute at the "
+            "largest storage ratio among the fields at FLIP <= 0.01, among all the dense "
+            "front brackets when none is; the field in brackets):", "",
+            *table(["target", "want"] + [s["scene"]["name"] for _, s in have], rows,
+                   "ll" + "r" * len(have)), ""]
 
 
 # --------------------------------------------------------------------------------------

@@ -221,3 +221,32 @@ def test_paper_fields_from_json(report, tmp_path):
     assert "| local@1000 | views | 0.0200 | 0.0150 | 0.750 | 0.5x / - |" in text
     assert "`experiments/results/bench_paper_cloud_fronts.png`" in text
     assert "smoke: skipped (smoke1.vdb absent)." in text
+
+
+def test_paper_targets_with_field_targets(report, tmp_path):
+    """bench_paper's issue-7 and issue-11 targets, one column per scene; a Tucker fit is
+    labelled by its rank (it has no sample count)."""
+    def ft(key, want, v, ok, pair):
+        return dict(key=key, want=want, measured=v, reached=ok, pair=pair)
+
+    scene = dict(scene=dict(name="cloud", shape=[8, 8, 8]), timed_size=64, error_size=64,
+                 rows={},
+                 targets=[dict(key="storage", measured=12.0, discrete=15.0, reached=False)],
+                 field_targets=[ft("flip_at", "<= 0.01", 0.0091, True, "tucker@8x8x8x6"),
+                                ft("storage", ">= 20x", 31.0, True, "tucker@8x8x8x6"),
+                                ft("render_bare", "<= 1.25x", 3.7, False, "tucker@8x8x8x6")])
+    _write(report, "bench_paper", dict(machine=_machine(), scenes=dict(cloud=scene)))
+    f = _markdown(tmp_path, "paper_targets")
+    assert report.main(["--files", str(f)]) == 0
+    text = f.read_text()
+    assert "| storage, dense / fitted at equal FLIP | >= 1000x | 12x (discrete 15x), no |" \
+        in text
+    assert "| best field FLIP | <= 0.01 | 0.0091, yes (tucker@8x8x8x6) |" in text
+    assert "| storage, dense / field at equal FLIP | >= 20x | 31x, yes (tucker@8x8x8x6) |" \
+        in text
+    assert "| render, fastest Tucker field / bare march | <= 1.25x | 3.7x, no" in text
+    assert "precompute, that field" not in text  # not measured: no row
+    assert report._fit_label(dict(model="tucker", rank=[8, 8, 8, 6], grid_nodes=64,
+                                  storage_dtype="float16", strategy=None,
+                                  weights="views")) == \
+        "Tucker rank 8x8x8x6 of the 64-node swept grid, float16, views-weighted"
