@@ -63,11 +63,11 @@ call (jax.monitoring) and is reported apart; render times are the median of
 machine hits all of them. Builds, sampling and fits are timed once (the first call less
 its compile time). **One image size per scene** for every render time and every image
 error (``timed_size`` = ``error_size`` in each scene of the JSON): each field's image
-error is of its first `render_image` call, the very render then timed. The reference
-and exact-SH renders shade every sample with hundreds of shadow rays, minutes per 64x64
-image of the paper's cloud on 2 busy cores and growing with the pixel count, so the
-default sizes (`SIZES`) are those at which a full run of the three scenes fits in an
-hour there; ``--size 256`` runs the paper's size. Image error:
+error is of its first `render_image` call, the very render then timed. The default size
+(`SIZES`) is the paper's 256x256 for every scene; the reference and exact-SH renders
+shade every sample with hundreds of shadow rays (about 40 s and 20 s per 64x64 image of
+the paper's cloud on 2 idle cores, growing with the pixel count), so ``--size 64`` (or
+``scene=int,...``) is the cheaper run. Image error:
 `shfit.metrics.image_error` against the reference (relative MSE, PSNR, HDR-FLIP of the
 image clamped at zero, and the negative fraction and minimum); ``field_rel_rms`` is
 against exact SH at density-weighted probe points.
@@ -194,9 +194,9 @@ SMOKE = WDAS.parent / "smoke1.vdb"
 SMOKE_OVERRIDES = (f"scene.path={SMOKE}", 'scene.up="y"', "scene.sigma_scale=8.0")
 SMOKE_VOXELS, SMOKE_VOXELS_QUICK = 112, 48
 #: Image size (pixels square, for every time and every error) per scene, full run and
-#: quick: the full run's reference costs minutes per 64x64 image on 2 shared cores and
-#: grows with the pixel count (see the module docstring).
-SIZES = dict(paper=64, wdas=128, smoke=64)
+#: quick: the paper's 256x256 for the full run (the reference and exact-SH images cost
+#: minutes each there on 2 idle cores; see the module docstring).
+SIZES = dict(paper=256, wdas=256, smoke=256)
 SIZE_QUICK = 24
 
 
@@ -1056,14 +1056,15 @@ def main(argv=None):
     for key in keys:
         if key not in SCENES:
             p.error(f"--scenes: unknown scene {key!r}; expected one of {', '.join(SCENES)}")
-    args = dict(scenes=keys, models=a.models, ladder=ladder, own_ladder=own_ladder,
-                sizes=sizes, naive_max_nodes=a.naive_max_nodes, naive_sample=a.naive_sample)
+    args = dict(models=a.models, ladder=ladder, own_ladder=own_ladder,
+                naive_max_nodes=a.naive_max_nodes, naive_sample=a.naive_sample)
     result = dict(machine=machine_facts(), quick=q, sizes=sizes, paper=PAPER,
                   targets=TARGETS, field_targets=FIELD_TARGETS, args=args, scenes={},
                   complete=False,
                   note="one image size per scene for its every time and every error "
                        "(timed_size = error_size in each scene)")
-    done = {} if a.fresh else resumable(a.out, result)
+    done = {} if a.fresh else {k: r for k, r in resumable(a.out, result).items()
+                               if k in keys and r.get("timed_size") == sizes[k]}
     if done:
         log(f"resuming {a.out}: {', '.join(done)} measured by the interrupted run "
             f"(started {done[next(iter(done))].get('started', '?')}); --fresh to redo them")
@@ -1106,8 +1107,9 @@ def main(argv=None):
 
 def resumable(out: Path, result: dict) -> dict:
     """The finished scenes of an interrupted run (``complete`` false) at ``out`` that
-    measured the same commit, clean, with the same arguments as ``result`` (the scenes
-    that can stand in this run), or nothing."""
+    measured the same commit, clean, with the same arguments as ``result`` (models,
+    dense ladder, naive build; the caller keeps those of its scenes at its sizes), or
+    nothing."""
     try:
         prev = json.loads(out.read_text())
     except (OSError, ValueError):
