@@ -637,8 +637,8 @@ def _field_targets(scenes) -> list[str]:
     rows = [[what, want.get(key, "-")] + [cell(by[k].get(key)) for k, _ in have]
             for key, what in FIELD_TARGET_ROWS if key in want]
     return ["Fitted fields against issue 11's targets (storage and precompute at the "
-            "largest storage ratio among the fields at FLIP <= 0.01, among all the dense "
-            "front brackets when none is; the field in brackets):", "",
+            "largest storage ratio among the fields at FLIP <= 0.01, among all the fields "
+            "the dense front brackets when none is; the field in brackets):", "",
             *table(["target", "want"] + [s["scene"]["name"] for _, s in have], rows,
                    "ll" + "r" * len(have)), ""]
 
