@@ -65,8 +65,9 @@ its compile time). **One image size per scene** for every render time and every 
 error (``timed_size`` = ``error_size`` in each scene of the JSON): each field's image
 error is of its first `render_image` call, the very render then timed. The default size
 (`SIZES`) is the paper's 256x256 for every scene; the reference and exact-SH renders
-shade every sample with hundreds of shadow rays (about 40 s and 20 s per 64x64 image of
-the paper's cloud on 2 idle cores, growing with the pixel count), so ``--size 64`` (or
+shade every sample with hundreds of shadow rays (on the paper's cloud and 2 idle cores:
+28 s and 14 s at 64x64, 489 s and 240 s at 256x256; ``render_s_once`` in
+results/bench_paper_64.json and bench_paper.json), so ``--size 64`` (or
 ``scene=int,...``) is the cheaper run. Image error:
 `shfit.metrics.image_error` against the reference (relative MSE, PSNR, HDR-FLIP of the
 image clamped at zero, and the negative fraction and minimum); ``field_rel_rms`` is
@@ -608,7 +609,7 @@ def weight_pairs(rows, eq) -> list[dict]:
     for k, r in rows.items():
         if r["kind"] != "fitted" or r.get("weights", "none") == "none":
             continue
-        twin = r.get("twin") or fit_name(r["model"], r["samples"], r["strategy"], "none")
+        twin = r["twin"]
         u = rows.get(twin)
         if u is None:
             continue
@@ -730,18 +731,13 @@ def field_targets(rows, eq) -> list[dict]:
                                           f"{T['flip_at']:g})",
                     want=f"<= {T['flip_at']:g}", measured=_flip(fits[best]), pair=best,
                     reached=bool(ok)))
-    sweeps = {k: r for k, r in rows.items() if r["kind"] == "dense" and r["build"] == "sweep"}
-    front = dense_front(sweeps)
     cand = []
-    for e in eq["dense_matching_fit"]:
-        ip = e.get("interp") or {}
-        f = fits.get(e["fit"])
-        if f is None:
-            continue
+    for e in eq["dense_matching_fit"]:  # every fit with a FLIP, its dense front beside it
+        ip = e["interp"]
         if ip.get("bracketed"):
             cand.append((e["fit"], ip["storage_bytes"], ip["sweep_s"], False))
-        elif ip.get("side") == "below" and front:  # finer than every grid: a lower bound
-            g = sweeps[front[-1]]
+        elif ip.get("side") == "below":  # finer than every grid: a lower bound
+            g = rows[ip["front"][-1]]
             cand.append((e["fit"], g["storage_bytes"], g["precompute_s"], True))
     pool = [c for c in cand if _flip(fits[c[0]]) <= T["flip_at"]] or \
         [c for c in cand if not c[3]]
@@ -1115,7 +1111,7 @@ def resumable(out: Path, result: dict) -> dict:
     except (OSError, ValueError):
         return {}
     m, pm = result["machine"], prev.get("machine") or {}
-    if (prev.get("complete", True) or m["dirty"] or pm.get("dirty")
+    if (prev.get("complete", True) or not m["git"] or m["dirty"] or pm.get("dirty")
             or pm.get("git") != m["git"] or prev.get("quick") != result["quick"]
             or prev.get("args") != result["args"]):
         return {}
