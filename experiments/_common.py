@@ -15,14 +15,14 @@ is installed in the environment, ``pip install -e .``).
   ``<name>_quick.json`` for a ``--quick`` run (git-ignored), so a smoke run never
   overwrites a committed result.
 - `write_json(path, obj)` / `write_text(path, text)` / `save_figure(fig, path)`: atomic
-  (`shfit.io.atomic_write`); JSON through `shfit.cache.to_json` (arrays as lists,
+  (`shfit.io.volumes.atomic_write`); JSON through `shfit.app.cache.to_json` (arrays as lists,
   non-finite floats as null).
 - `timed(fn, repeats)`: a first call (compile + run; compile time from JAX's own compile
-  events, `shfit.experiment.timed`), then ``repeats`` compiled calls: a `Timing` with
+  events, `shfit.app.run.timed`), then ``repeats`` compiled calls: a `Timing` with
   their median and min-max spread. `REPEATS` (5) unless a script says otherwise.
-- `image_error(img, ref)`: `shfit.metrics.image_error` (rel. MSE, PSNR, HDR-FLIP of the
+- `image_error(img, ref)`: `shfit.core.metrics.image_error` (rel. MSE, PSNR, HDR-FLIP of the
   image clamped at zero, negative fraction and minimum).
-- `BenchScene`: a config's `shfit.experiment.RunSetup` with a timing camera and an error
+- `BenchScene`: a config's `shfit.app.run.RunSetup` with a timing camera and an error
   camera; `reference_at`, `exact_images`.
 - `gather_limit`, `bench_transfer`, `bench_dense`: density lookups per second of the
   visibility march and the dense builds against the machine's random-gather rate.
@@ -53,16 +53,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shfit import dense, metrics, render
-from shfit import visibility as vis
-from shfit.cache import format_bytes as fmt_bytes  # noqa: F401 - the one byte format, for the benches
-from shfit.cache import to_json
-from shfit.experiment import RunSetup
-from shfit.experiment import timed as _first_call
-from shfit.fields import Exact
-from shfit.io import atomic_write
+from shfit.app.cache import format_bytes as fmt_bytes  # noqa: F401 - the one byte format, for the benches
+from shfit.app.cache import to_json
+from shfit.app.run import RunSetup
+from shfit.app.run import timed as _first_call
+from shfit.core import metrics as metrics
+from shfit.core.sh import sphere_rule
+from shfit.fields import dense as dense
+from shfit.fields.base import Exact
+from shfit.io.volumes import atomic_write
+from shfit.render import image as render
 from shfit.sampling import place_samples
-from shfit.sh import sphere_rule
+from shfit.transport import visibility as vis
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -270,7 +272,7 @@ def interleaved(fns: dict, repeats: int = REPEATS) -> dict[str, Timing]:
 
 
 def image_error(img, ref) -> dict:
-    """`shfit.metrics.image_error` of ``img`` against ``ref`` (without the FLIP map)."""
+    """`shfit.core.metrics.image_error` of ``img`` against ``ref`` (without the FLIP map)."""
     return metrics.image_error(img, ref)[0]
 
 
@@ -531,7 +533,7 @@ MITSUBA_SAMPLERS = ("independent", "stratified", "multijitter", "ldsampler")
 
 
 def mitsuba_variant() -> str:
-    from shfit import mitsuba as sm
+    from shfit.interop import mitsuba as sm
 
     return "llvm_ad_rgb" if sm.have_variant("llvm_ad_rgb") else "scalar_rgb"
 
@@ -546,10 +548,10 @@ def _realized_spp(mi, sampler: str, spp: int) -> int:
 
 
 def pixel_reference(volume, env, cam, supersample: int = 2, **kw) -> Timing:
-    """`shfit.mitsuba.pixel_average_reference` (our reference averaged over each pixel's
+    """`shfit.interop.mitsuba.pixel_average_reference` (our reference averaged over each pixel's
     footprint, Mitsuba's box filter: the truth Mitsuba's images are scored against), run
     once as `reference_at`."""
-    from shfit import mitsuba as sm
+    from shfit.interop import mitsuba as sm
 
     return timed(lambda: sm.pixel_average_reference(volume, env, cam,
                                                     supersample=supersample, **kw),
@@ -572,8 +574,8 @@ def mitsuba_sweep(volume, env, cam, ref_box, spps, *, variant: str | None = None
     `pixel_reference`). Scene load and a warm-up render (LLVM kernel compilation) are
     timed apart from the renders; each spp is rendered once untimed before the timed
     render (the kernels of the non-independent samplers depend on the sample count).
-    ``scene_kw`` go to `shfit.mitsuba.load_scene`."""
-    from shfit import mitsuba as sm
+    ``scene_kw`` go to `shfit.interop.mitsuba.load_scene`."""
+    from shfit.interop import mitsuba as sm
 
     variant = variant or mitsuba_variant()
     mi = sm.set_variant(variant)
@@ -627,7 +629,7 @@ def mitsuba_match(sweep: dict, volume, env, cam, ref_box, flip_target: float, *,
     the fewest samples (after its own rounding) is then timed at that spp, ``repeats``
     renders with distinct seeds (median, min-max), and the very images timed are scored.
     ``reached`` is whether their median FLIP is at most the target."""
-    from shfit import mitsuba as sm
+    from shfit.interop import mitsuba as sm
 
     mi = sm.set_variant(sweep["variant"])
     per = {}
@@ -694,9 +696,9 @@ def front_panel(ax, points, xkey: str, *, ykey: str = "flip", floor: float | Non
     ``image.flip``), and optionally ``weights`` (not ``"none"``: drawn hollow) and
     ``paper_placement`` (true: a triangle). The dense grids are joined by a line (the
     dense front, by cost), the Pareto front of every point is a step line
-    (`shfit.plots.pareto_front`) and ``floor`` a dashed horizontal line. Points without
+    (`shfit.app.plots.pareto_front`) and ``floor`` a dashed horizontal line. Points without
     a positive cost or an error are left out."""
-    from shfit.plots import pareto_front
+    from shfit.app.plots import pareto_front
 
     def err(p):
         return p.get(ykey, (p.get("image") or {}).get("flip"))

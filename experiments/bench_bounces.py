@@ -12,7 +12,7 @@ N is 1, 2, 3, 4, 5, 6, 8, 12, 16 (1..6 with ``--quick``).
 Scenes: ``configs/default.toml`` (the 64^3 sphere cloud) and ``configs/wdas_cloud.toml``
 (the Disney cloud from ``../shared/data``; skipped, with a line in the JSON and the
 table, when absent), each at ``[scene] albedo = 0.99`` under its sky and direct sun,
-for each ``--g`` (``phase_g``; g != 0 only where `shfit.multiscatter` takes a
+for each ``--g`` (``phase_g``; g != 0 only where `shfit.fields.multiscatter` takes a
 ``phase_g``, else recorded as skipped). One camera (the config's view) at ``--size``
 pixels square (64; 32 with ``--quick``) for every time and every error.
 
@@ -22,9 +22,9 @@ Per cloud and g (docs/design.md, physics: bounces):
    resolution ``R`` (what ``shfit run`` gives the dense grid and the fitted models): its
    seed (the dense SH sweep and the sun's transmittance sweep, `_common.timed`; for
    g > 0 also those of the similarity relation's reduced medium,
-   `shfit.multiscatter.reduced_medium`, whose isotropic bounces the chain iterates, and
+   `shfit.fields.multiscatter.reduced_medium`, whose isotropic bounces the chain iterates, and
    the forward transfer ``t* - t`` shaded with HG from bounce 2 on), then
-   the bounce operator `shfit.multiscatter.bounce` applied ``M - 1`` times
+   the bounce operator `shfit.fields.multiscatter.bounce` applied ``M - 1`` times
    (``--converged``, 24; 8 with ``--quick``). Each bounce is one call of the same
    compiled operator: its cost is the median (min-max) of the compiled calls of that
    chain (bounces 3..M, at least `_common.REPEATS`), its compile time the first call's
@@ -36,7 +36,7 @@ Per cloud and g (docs/design.md, physics: bounces):
 2. **Render.** The dense grid rendered with its bounces folded in (one `DenseGrid` plus
    one `SunGrid`: the same shapes as single scattering, so the cost does not grow with
    N; interleaved with the single-scattering dense render) and the image of bounces
-   2..N alone (`shfit.multiscatter.ms_image`, what the reference and exact SH add to
+   2..N alone (`shfit.render.image.ms_image`, what the reference and exact SH add to
    their exact single scattering); the reference's single scattering once.
 3. **Image error of N bounces.** The exact single scattering (`render_reference`:
    quadrature of ``L_env V p``, the exact shadow march to the sun) plus bounces 2..N of
@@ -48,7 +48,7 @@ Per cloud and g (docs/design.md, physics: bounces):
    tests/test_mitsuba.py) and HDR-FLIP (`_common.image_error`). Beside it the fitted
    fields' own error: the dense grid, the global and the local fit of the config's
    ``[fit]`` (exact SH at the config's ``[sampling]`` samples, the sun's transmittance
-   fitted at the same samples, as `shfit.experiment`), single scattering against the
+   fitted at the same samples, as `shfit.app.run`), single scattering against the
    reference's single scattering, and each with bounces 2..N of the grid against the
    converged image (the fits are linear in their values, so a fit of the samples'
    transfer plus the grid's bounces there renders as the fit's single scattering plus a
@@ -71,16 +71,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shfit import multiscatter as msc  # noqa: E402
-from shfit import render  # noqa: E402
-from shfit.config import load_config  # noqa: E402
-from shfit.dense import dense_grid_sweep  # noqa: E402
-from shfit.experiment import RunSetup, dense_resolution, fit_model  # noqa: E402
-from shfit.experiment import timed as first_call  # noqa: E402
-from shfit.fields import DenseGrid  # noqa: E402
+from shfit.app.config import load_config  # noqa: E402
+from shfit.app.run import RunSetup, dense_resolution, fit_model  # noqa: E402
+from shfit.app.run import timed as first_call  # noqa: E402
+from shfit.fields import multiscatter as msc  # noqa: E402
+from shfit.fields.base import DenseGrid  # noqa: E402
+from shfit.fields.dense import dense_grid_sweep  # noqa: E402
+from shfit.render import image as render  # noqa: E402
 from shfit.sampling import place_samples  # noqa: E402
-from shfit.sun import SunFitted, SunGrid, sun_transmittance_at, sun_transmittance_grid  # noqa: E402
-from shfit.visibility import transfer_at  # noqa: E402
+from shfit.transport.sun import SunFitted, SunGrid, sun_transmittance_at, sun_transmittance_grid  # noqa: E402
+from shfit.transport.visibility import transfer_at  # noqa: E402
 
 #: The albedo of every run here (issue 14: clouds scatter ~99% of what they extinguish).
 ALBEDO = 0.99
@@ -102,8 +102,8 @@ REF_GRID_BOUNCES = 8
 
 def _bounce_medium(volume, g: float):
     """The medium the bounces 2..N iterate in: the volume itself at ``g = 0``, else
-    `shfit.multiscatter.reduced_medium` (the similarity relation; the volume itself for
-    ``g < 0``), or None when `shfit.multiscatter` has none (g != 0 not implemented)."""
+    `shfit.fields.multiscatter.reduced_medium` (the similarity relation; the volume itself for
+    ``g < 0``), or None when `shfit.fields.multiscatter` has none (g != 0 not implemented)."""
     if g == 0.0:
         return volume
     red = getattr(msc, "reduced_medium", None)
@@ -174,7 +174,7 @@ def _fields(setup, grid, K):
 
 def _fitted(setup, cfg, quick):
     """The config's ``[fit]`` models fitted to exact SH (and the sun's ``T``) at the
-    config's ``[sampling]`` samples, as `shfit.experiment.stage_fit` does."""
+    config's ``[sampling]`` samples, as `shfit.app.run.stage_fit` does."""
     sc, vol = cfg.sampling, setup.volume
     skw = {}
     if sc.strategy == "isosurface":
@@ -227,11 +227,11 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     ss = np.asarray(ref_t.result, np.float64)
     mkw = setup.render_kw
     # the diffuse bounces with the isotropic phase; the forward part (g > 0) with HG
-    bimg = [np.asarray(msc.ms_image(vol, t, setup.light_sh, cam, sun=setup.sun, **mkw),
+    bimg = [np.asarray(render.ms_image(vol, t, setup.light_sh, cam, sun=setup.sun, **mkw),
                        np.float64) for t in per]
-    fimg = 0.0 if fwd is None else np.asarray(msc.ms_image(
+    fimg = 0.0 if fwd is None else np.asarray(render.ms_image(
         vol, fwd, setup.light_sh, cam, sun=setup.sun, phase_g=g, **mkw), np.float64)
-    ms_t = C.timed(lambda: msc.ms_image(vol, per[0], setup.light_sh, cam, sun=setup.sun,
+    ms_t = C.timed(lambda: render.ms_image(vol, per[0], setup.light_sh, cam, sun=setup.sun,
                                         **mkw), repeats)
     one = _fields(setup, single, K)
     nmax = max(Ns)
@@ -310,10 +310,10 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
         C.log(f"  reference grid {ref_res}: seed + {nr - 1} bounces ...")
         _, rseed, rfwd, rseed_t = _seed(setup, red, ref_res, 1)
         rper, rchain_t = _chain(red, rseed, nr - 1, bkw)
-        rimg = np.asarray(msc.ms_image(vol, sum(rper[1:], rper[0]), setup.light_sh, cam,
+        rimg = np.asarray(render.ms_image(vol, sum(rper[1:], rper[0]), setup.light_sh, cam,
                                        sun=setup.sun, **mkw), np.float64)
         if rfwd is not None:
-            rimg = rimg + np.asarray(msc.ms_image(vol, rfwd, setup.light_sh, cam,
+            rimg = rimg + np.asarray(render.ms_image(vol, rfwd, setup.light_sh, cam,
                                                   sun=setup.sun, phase_g=g, **mkw))
         ref_n = ss + rimg
         ref_grid = dict(resolution=list(ref_res), bounces=nr, **rseed_t, **rchain_t,
@@ -443,7 +443,7 @@ def main(argv=None):
                 clouds.append(dict(scene=name, phase_g=g, skipped=f"{C.WDAS} is absent"))
                 continue
             if g != 0 and not hasattr(msc, "reduced_medium"):
-                clouds.append(dict(scene=name, phase_g=g, skipped="shfit.multiscatter takes"
+                clouds.append(dict(scene=name, phase_g=g, skipped="shfit.fields.multiscatter takes"
                                    " no phase_g (bounces of an anisotropic phase)"))
                 continue
             cf, tc = C.machine_facts(), time.perf_counter()

@@ -11,14 +11,14 @@ wide), single scattering, isotropic phase, the config's sky without a sun (the s
 of `bench_speed_error`), at each ``--sigma`` (``[scene] sigma_scale``; 12 is the
 config's: 0.375 optical depth per voxel at density 1). For R = 16, 32, 64, 96 nodes a
 side (cubic cells; 96 is finer than the volume's voxels) the swept dense grid
-(`shfit.dense.dense_field`, 256 directions), and at R <= 32 also the naive build (exact
+(`shfit.fields.dense.dense_field`, 256 directions), and at R <= 32 also the naive build (exact
 transfer at each node), are:
 
 - evaluated at 3000 random points inside the medium (density > 0.05) against the exact
-  transfer there (`shfit.visibility.transfer_at`, the same 256 directions): the relative
+  transfer there (`shfit.transport.visibility.transfer_at`, the same 256 directions): the relative
   RMS error of the DC coefficient (``dc_rel_rms``), and the trilinear lookup checked
   against scipy's ``RegularGridInterpolator`` on the same node values (``lookup_max_abs``);
-- rendered at 48x48 (`shfit.render.render_image`): HDR-FLIP against the reference
+- rendered at 48x48 (`shfit.render.image.render_image`): HDR-FLIP against the reference
   (384 directions) beside exact SH's (the floor).
 
 No timed assertions; build and render seconds are recorded for orientation only.
@@ -47,14 +47,16 @@ POINTS = 3000
 def one_sigma(sigma: float, nodes, size: int) -> dict:
     from scipy.interpolate import RegularGridInterpolator
 
-    from shfit import lighting, metrics, render
-    from shfit.config import load_config
-    from shfit.dense import dense_field, grid_points
-    from shfit.experiment import build_camera, build_scene
-    from shfit.fields import Exact
-    from shfit.reference import render_reference
-    from shfit.visibility import transfer_at
-    from shfit.volume import sample_density
+    from shfit.app.config import load_config
+    from shfit.app.run import build_camera, build_scene
+    from shfit.core import metrics as metrics
+    from shfit.core.volume import sample_density
+    from shfit.fields.base import Exact
+    from shfit.fields.dense import dense_field, grid_points
+    from shfit.render import image as render
+    from shfit.render.reference import render_reference
+    from shfit.scene import lighting as lighting
+    from shfit.transport.visibility import transfer_at
 
     cfg = load_config(ROOT / "configs" / "default.toml",
                       [f"scene.sigma_scale={sigma}", "scene.phase_g=0.0",

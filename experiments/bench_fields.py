@@ -17,7 +17,7 @@ imported (run it with ``PYTHONPATH`` at a worktree of an older commit for a befo
 Every image (error and timing) is rendered at the same size (96^2, quick 48^2) with the
 config's camera, light, sun and phase; at small sizes a render's fixed costs (ray set-
 up, tracing) weigh against the bare march, so the render ratio is an upper bound. FLIP
-is against `shfit.render.render_reference`; the floor is the exact-SH render. Render
+is against `shfit.render.image.render_reference`; the floor is the exact-SH render. Render
 times are the median of `REPEATS` compiled calls (`_common.timed`), against the bare
 march (the fused march with no field) timed the same way. Precompute excludes
 compilation: a dense grid's is its sweep; a Tucker field from a grid adds its fit to the
@@ -25,7 +25,7 @@ compilation: a dense grid's is its sweep; a Tucker field from a grid adds its fi
 their exact transfer. With a direct sun (the Disney config) every method shares one sun
 transmittance grid over the volume's voxels, counted in none of them.
 
-Weights (`shfit.weights`): ``views`` = sigma * T averaged over `DEFAULT_VIEWS` cameras
+Weights (`shfit.fields.weights`): ``views`` = sigma * T averaged over `DEFAULT_VIEWS` cameras
 around the volume at the config camera's distance, at the samples (fits from samples)
 or at the grid nodes, dilated by one node and floored at `NODE_WEIGHT_FLOOR` (Tucker
 from a grid); channel weights from the light's band energy (``light``).
@@ -72,23 +72,24 @@ from _common import (
 )
 
 import shfit
-from shfit import fit, render
-from shfit.config import load_config
-from shfit.dense import dense_grid_sweep, grid_points
-from shfit.experiment import RunSetup
-from shfit.fields import DenseGrid, Exact
-from shfit.march import check_chunk, setup_rays
-from shfit.sampling import place_samples
-from shfit.shading import make_lit_shader
-from shfit.tucker import grid_shape, tucker_from_grid, tucker_from_samples
-from shfit.visibility import transfer_at
-from shfit.weights import (
+from shfit.app.config import load_config
+from shfit.app.run import RunSetup
+from shfit.fields import poly as fit
+from shfit.fields.base import DenseGrid, Exact
+from shfit.fields.dense import dense_grid_sweep, grid_points
+from shfit.fields.tucker import grid_shape, tucker_from_grid, tucker_from_samples
+from shfit.fields.weights import (
     DEFAULT_VIEWS,
     channel_weights,
     dilate_nodes,
     field_image_rms,
     point_weights,
 )
+from shfit.render import image as render
+from shfit.render.shading import make_lit_shader
+from shfit.sampling import place_samples
+from shfit.transport.march import check_chunk, setup_rays
+from shfit.transport.visibility import transfer_at
 
 SCENES = {"default": "configs/default.toml", "wdas": "configs/wdas_cloud.toml"}
 #: Floor of the dilated node weights (relative to their mean): empty space still pins
@@ -262,7 +263,7 @@ class Bench:
 
     def _march_only(self, field, kw):
         """The fused march with ``field``'s shader built once outside the timed call
-        (`shfit.shading.make_lit_shader`: the light folded in): the per-sample cost on
+        (`shfit.render.shading.make_lit_shader`: the light folded in): the per-sample cost on
         top of the bare march, without `render_image`'s per-render work (the fold, the
         traceability check, the background and compose)."""
         s = self.setup
@@ -285,7 +286,7 @@ class Bench:
         Each field also as ``(march only)`` (`_march_only`: its shader built once, outside
         the timed call). ``ratio_rounds`` are each round's render / bare march; ``cpu_s``
         the median process CPU seconds (`_interleaved_cpu`); ``max_rel_diff`` the image
-        against that of the decompressed grid (`shfit.fields.DenseGrid`)."""
+        against that of the decompressed grid (`shfit.fields.base.DenseGrid`)."""
         s, p = self.setup, self.plan
         fields = {f"dense@{p.grid_nodes}": DenseGrid(self.grid, *self.box)}
         for rank in p.ranks:

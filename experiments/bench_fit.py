@@ -4,7 +4,7 @@ For each case: fit time (after compilation; compile time reported apart), evalua
 throughput (points/s, after compilation), accuracy (relative RMS on held-out points)
 and storage, side by side in one run:
 
-- ``global``: `shfit.fit.fit_polynomial` (Legendre, shared LU), N x K x d grid;
+- ``global``: `shfit.fields.poly.fit_polynomial` (Legendre, shared LU), N x K x d grid;
 - ``lstsq``: ``numpy.linalg.lstsq`` (SVD, float64) on the same samples and degree;
 - ``mls``: `fit_mls` (degree 1 and 2, 32 neighbours), N <= 1e4 (brute-force
   neighbours are O(N) per query);
@@ -48,14 +48,14 @@ from numpy.polynomial import legendre
 from scipy.interpolate import RBFInterpolator
 
 from shfit import make_scene, transfer_at
-from shfit.fit import (
+from shfit.core.metrics import field_rel_rms as rel_rms
+from shfit.fields.poly import (
     IllConditionedFitWarning,
     fit_local,
     fit_mls,
     fit_polynomial,
     num_terms,
 )
-from shfit.metrics import field_rel_rms as rel_rms
 
 N_HELD_OUT = 10_000
 EVAL_POINTS = {"global": 100_000, "local": 100_000, "mls": 10_000, "rbf": 10_000,

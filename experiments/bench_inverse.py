@@ -3,15 +3,15 @@ Mitsuba 3 (issue 15).
 
 Light. A cloud under a procedural sky with a sun, seen by a fitting view and a held-out
 view. The target is our reference render (direct quadrature of the full map, no SH) of
-the fitting view; `shfit.inverse.fit_light` solves for the SH light on that view's
-exact-SH transfer images (`shfit.fields.Exact`). Reported per band count: the light's
+the fitting view; `shfit.inverse.light.fit_light` solves for the SH light on that view's
+exact-SH transfer images (`shfit.fields.base.Exact`). Reported per band count: the light's
 relative error against the map's own SH projection, ``cond`` and the ridge, the change
 under 1% Gaussian noise beside its bound ``sqrt(cond) * 1%`` (equilibrated coordinates),
 and the held-out view relit with the recovered light against the reference (FLIP,
 rel. MSE), beside the same view relit with the true projection (the SH floor).
 
 Density. A sphere cloud at ``resolution^3`` rendered by our reference from N views
-(the targets, for both methods). Ours: `shfit.inverse.fit_density` (Adam on
+(the targets, for both methods). Ours: `shfit.inverse.light.fit_density` (Adam on
 ``softplus^-1(density)``, the transfer of the current density differentiated at a
 16^3 grid, coarse to fine 8 -> 16 -> 32). Mitsuba 3: its volumetric inverse-rendering
 tutorial's method, ``prbvolpath`` (``max_depth=2``: single scattering, as our export's
@@ -60,10 +60,9 @@ from _common import (
     write_json,
 )
 
-from shfit import lighting as L
-from shfit import scenes
-from shfit.fields import Exact
-from shfit.inverse import (
+from shfit.core.volume import Volume
+from shfit.fields.base import Exact
+from shfit.inverse.light import (
     DEFAULT_TRANSFER_RESOLUTION,
     default_schedule,
     fit_density,
@@ -74,9 +73,10 @@ from shfit.inverse import (
     volume_mass,
     with_sun_channel,
 )
-from shfit.render import Camera, TransferImages, relight, render_reference, transfer_images
-from shfit.sun import Sun
-from shfit.volume import Volume
+from shfit.render.image import Camera, TransferImages, relight, render_reference, transfer_images
+from shfit.scene import lighting as L
+from shfit.scene import scenes as scenes
+from shfit.transport.sun import Sun
 
 #: Mitsuba's tutorial clamps its grid to ``[1e-6, 1]`` (densities of O(1)); ours too.
 DENSITY_CLAMP = 1.0
@@ -86,7 +86,7 @@ MITSUBA_LR = 0.02
 FINEST_SPP_FACTOR = 8
 #: Pixel weights of the light fit, of the cloud's coverage ``1 - T_far``: every pixel
 #: alike, or the sky discounted (its full-frequency radiance is what a few SH bands
-#: cannot fit; `shfit.inverse.fit_light`'s ``weights``).
+#: cannot fit; `shfit.inverse.light.fit_light`'s ``weights``).
 LIGHT_WEIGHTS = {"all": None, "coverage^2": lambda c: c * c}
 SKY = dict(zenith_rgb=(0.25, 0.45, 1.0), horizon_rgb=(1.0, 0.9, 0.75),
            ground_rgb=(0.25, 0.2, 0.15), sun_dir=(0.4, 0.3, 0.85), sun_strength=6.0,
@@ -285,7 +285,7 @@ def mitsuba_fit(truth: Volume, env, cams, targets, sched, *, spp, lr, init_densi
                 variant="llvm_ad_rgb"):
     import drjit as dr
 
-    from shfit.mitsuba import set_variant, to_mitsuba_dict
+    from shfit.interop.mitsuba import set_variant, to_mitsuba_dict
 
     mi = set_variant(variant)
     r0 = sched[0][0]

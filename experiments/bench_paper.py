@@ -6,7 +6,7 @@ Out:  experiments/results/bench_paper.json (atomic), bench_paper.md (the tables)
       Markdown; ``--quick`` writes bench_paper_quick.* and bench_paper_<scene>_fronts_quick.png
       (git-ignored) instead.
 
-Scenes (each from its config in ``configs/``, built by `shfit.experiment.RunSetup`):
+Scenes (each from its config in ``configs/``, built by `shfit.app.run.RunSetup`):
 
 - ``paper``: `configs/paper.toml`, the paper's 204x173x321 sphere-primitive cloud;
 - ``wdas``: `configs/wdas_cloud.toml`, the real 1/16 Disney cloud from ``../shared/data``;
@@ -27,7 +27,7 @@ Methods, all in one run on the same machine, same view, same renderer:
 - ``dense_naive@R``: the paper's naive build (`transfer_at` at every node). When the grid
   has more than ``--naive-max-nodes`` nodes it is timed on a random subset of
   ``--naive-sample`` nodes and extrapolated to the grid by the number of density lookups
-  (`shfit.visibility.count_lookups`), marked ``extrapolated``; its field, render and
+  (`shfit.transport.visibility.count_lookups`), marked ``extrapolated``; its field, render and
   image are then those of the swept grid of the same nodes (same nodes, same quadrature;
   the two builds agree to discretisation error);
 - fitted fields ``global`` (the paper's global polynomial, degree 3), ``local``
@@ -39,16 +39,16 @@ Methods, all in one run on the same machine, same view, same renderer:
   - each placement of `PLACEMENTS` at the probe count (1000), per model; the best by
     FLIP (``placement`` in the JSON) is run at every count too;
   - both placements (the paper's and the best) each with ``[fit] weights = "views"``
-    (`WEIGHTS`, `shfit.weights`: sigma_t times the transmittance averaged over 12 views)
+    (`WEIGHTS`, `shfit.fields.weights`: sigma_t times the transmittance averaged over 12 views)
     beside the unweighted fit (``weight_pairs``, side by side in the table).
 
 - issue 11's fields at the probe count, each unweighted and ``+views`` (a weighted fit
   also takes ``[fit] channel_weights = "light"``, which changes these fields only):
-  ``octree@count/placement`` (`shfit.octree`: the local model's cells refined by the
+  ``octree@count/placement`` (`shfit.fields.octree`: the local model's cells refined by the
   held-out weighted residual) and ``tucker_samples@count/placement`` (Tucker fitted
   straight from the samples on a `TUCKER_SAMPLE_GRID`-node grid, rank the last of
   `TUCKER_RANKS`), both at the local model's best placement; ``tucker@<rank>`` at each of
-  `TUCKER_RANKS` (`shfit.tucker`: HOSVD and weighted ALS of the SH grid swept at
+  `TUCKER_RANKS` (`shfit.fields.tucker`: HOSVD and weighted ALS of the SH grid swept at
   `TUCKER_GRID` nodes on the long axis). Tucker fields are stored in float16
   (`TUCKER_DTYPE`), the others in float32.
 
@@ -69,7 +69,7 @@ shade every sample with hundreds of shadow rays (on the paper's cloud and 2 idle
 28 s and 14 s at 64x64, 489 s and 240 s at 256x256; ``render_s_once`` in
 results/bench_paper_64.json and bench_paper.json), so ``--size 64`` (or
 ``scene=int,...``) is the cheaper run. Image error:
-`shfit.metrics.image_error` against the reference (relative MSE, PSNR, HDR-FLIP of the
+`shfit.core.metrics.image_error` against the reference (relative MSE, PSNR, HDR-FLIP of the
 image clamped at zero, and the negative fraction and minimum); ``field_rel_rms`` is
 against exact SH at density-weighted probe points.
 
@@ -155,14 +155,15 @@ from _common import (
     write_text,
 )
 
-from shfit import metrics, render
-from shfit.config import config_from_dict, config_to_dict, load_config
-from shfit.dense import dense_field, dense_grid_sweep, grid_points
-from shfit.experiment import fit_model
+from shfit.app.config import config_from_dict, config_to_dict, load_config
+from shfit.app.run import fit_model
+from shfit.core import metrics as metrics
+from shfit.core.sh import sphere_rule
+from shfit.fields.dense import dense_field, dense_grid_sweep, grid_points
+from shfit.fields.tucker import grid_shape
+from shfit.render import image as render
 from shfit.sampling import density_samples
-from shfit.sh import sphere_rule
-from shfit.tucker import grid_shape
-from shfit.visibility import count_lookups, transfer_at
+from shfit.transport.visibility import count_lookups, transfer_at
 
 ROOT = RESULTS.parents[1]
 
@@ -177,7 +178,7 @@ PAPER_PLACEMENT = "isosurface"
 #: about halved); the others of `shfit.sampling.STRATEGIES` did not, and each placement
 #: costs a fit per model (minutes for the local model on the paper's cloud).
 PLACEMENTS = ("density",)
-#: The weighted fits run beside the unweighted (`[fit] weights`, `shfit.weights`):
+#: The weighted fits run beside the unweighted (`[fit] weights`, `shfit.fields.weights`):
 #: sigma_t times the transmittance averaged over 12 views around the volume.
 WEIGHTS = ("none", "views")
 SCENES = ("paper", "wdas", "smoke")

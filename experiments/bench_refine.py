@@ -13,7 +13,7 @@ cost about an eighth of the full run's per step.
 The default config (``configs/default.toml``: sphere cloud, sky and direct sun, g = 0.6)
 at a small size, the global cubic (``[fit] model = "global"``, degree 3), placed by
 ``[sampling] strategy`` (isosurface) with the same seed, then for each arm the run's own
-stages (`shfit.experiment.stage_samples`, `stage_fit`): ``refine = "none"``, or
+stages (`shfit.app.run.stage_samples`, `stage_fit`): ``refine = "none"``, or
 ``"lm"`` with ``refine_objective = "probes"`` (the run's probes) or ``"image"`` (the
 run's camera and light). FLIP, rel. MSE and PSNR of each fitted render against the
 run's reference (`stage_reference`), field rel. RMS on the probes, the objective
@@ -30,9 +30,9 @@ import time
 
 from _common import ROOT, finish_facts, image_error, log, machine_facts, results_path, write_json
 
-from shfit import config as C
-from shfit import experiment as E
-from shfit.cache import Cache
+from shfit.app import config as C
+from shfit.app import run as E
+from shfit.app.cache import Cache
 
 ARMS = (("none", "probes"), ("lm", "probes"), ("lm", "image"))
 

@@ -16,9 +16,9 @@ their min-max spread beside it):
   the fused march's own loop with no field), *interleaved* with the field renders it
   is compared to (`_common.interleaved`: round-robin repeats);
 - ``dense``: trilinear lookups in a dense SH grid (`dense_grid_naive`, `DenseGrid`);
-- ``fitted``: the paper's global polynomial (`shfit.fit.fit_polynomial` on
-  density-weighted samples) when `shfit.fit` imports;
-- ``local``: the partition-of-unity field (`shfit.fit.fit_local`, default cells and
+- ``fitted``: the paper's global polynomial (`shfit.fields.poly.fit_polynomial` on
+  density-weighted samples) when `shfit.fields.poly` imports;
+- ``local``: the partition-of-unity field (`shfit.fields.poly.fit_local`, default cells and
   degree) on the same samples;
 - each field twice: ``<name>`` with the fused one-pass march (``fused=True``; the
   default for dense and global, not for local) and ``<name>_two_pass``
@@ -38,7 +38,7 @@ at the start and the end (``machine``): the machine is shared, and the timings m
 its load.
 
 Disney cloud: y-up, turned z-up by the proper rotation (x, y, z) -> (x, -z, y)
-(`shfit.volume.y_up_to_z_up`), moved to a box whose longest axis spans [-1, 1]
+(`shfit.core.volume.y_up_to_z_up`), moved to a box whose longest axis spans [-1, 1]
 (`normalized_box`), and ``sigma_scale`` set so the mean optical depth along the view
 axis of the columns that hold any density is `TARGET_MEAN_TAU` (thick but not black).
 """
@@ -64,16 +64,18 @@ from _common import (
     write_json,
 )
 
-from shfit import lighting, metrics, render
-from shfit.dense import dense_grid_naive
-from shfit.fields import DenseGrid, Exact
-from shfit.fit import fit_local, fit_polynomial
-from shfit.images import write_exr, write_png
-from shfit.io import load_volume
+from shfit.core import metrics as metrics
+from shfit.core.volume import normalized_box, resampled, y_up_to_z_up
+from shfit.fields.base import DenseGrid, Exact
+from shfit.fields.dense import dense_grid_naive
+from shfit.fields.poly import fit_local, fit_polynomial
+from shfit.io.images import write_exr, write_png
+from shfit.io.volumes import load_volume
+from shfit.render import image as render
 from shfit.sampling import density_samples
-from shfit.scenes import make_scene
-from shfit.visibility import transfer_at
-from shfit.volume import normalized_box, resampled, y_up_to_z_up
+from shfit.scene import lighting as lighting
+from shfit.scene.scenes import make_scene
+from shfit.transport.visibility import transfer_at
 
 TARGET_MEAN_TAU = 4.0
 DISNEY = WDAS

@@ -15,7 +15,7 @@ so its prefix at each count is exactly what a run with that budget would return.
 
 Refinement: a small isosurface set, moved by `refine_samples` (LM, Gauss-Newton, BFGS)
 to lower the error of the refinement's ridge-regularised global fit on its probes
-(held-out errors refit it with `shfit.fit.fit_polynomial_in_box`, the same fit);
+(held-out errors refit it with `shfit.fields.poly.fit_polynomial_in_box`, the same fit);
 each solve runs twice (the second reuses the compilation), so compile and run times
 are reported apart. Errors before/after on the refinement probes and on the
 held-out probes.
@@ -39,8 +39,8 @@ from _common import finish_facts, machine_facts, results_path, timed, write_json
 
 import shfit
 from shfit import sampling as S
-from shfit.fit import fit_local, fit_polynomial, fit_polynomial_in_box
-from shfit.metrics import field_rel_rms
+from shfit.core.metrics import field_rel_rms
+from shfit.fields.poly import fit_local, fit_polynomial, fit_polynomial_in_box
 
 BASELINES = ("isosurface", "primitives", "uniform", "density", "jittered_grid")
 

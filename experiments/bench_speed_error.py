@@ -7,7 +7,7 @@ Out:  experiments/results/bench_speed_error.json (atomic), bench_speed_error.md,
       front of all fields drawn); ``--scene wdas`` / ``smoke`` write
       bench_speed_error_wdas.* / _smoke.*; ``--quick`` adds ``_quick`` (git-ignored).
 
-Scenes, built by `shfit.experiment.RunSetup`: the procedural sphere cloud of
+Scenes, built by `shfit.app.run.RunSetup`: the procedural sphere cloud of
 `configs/default.toml` (64^3; 32^3 with ``--quick``); the Disney cloud of
 `configs/wdas_cloud.toml` (``--scene wdas``: 126x154x86; resampled to 48 with
 ``--quick``); OpenVDB's smoke plume ``../shared/data/smoke1.vdb`` through the same
@@ -21,7 +21,7 @@ Lights (all lat-long skies):
   bands cannot hold it; this is where the approximation is expected to lose).
 
 Every field is rendered once into per-pixel transfer images
-(`shfit.render.transfer_images`, which do not depend on the light) and relit under each
+(`shfit.render.image.transfer_images`, which do not depend on the light) and relit under each
 light (`relight`); each light's image is compared with its own reference (direct
 quadrature, `render_reference`): relative MSE, PSNR, HDR-FLIP. **One size** (``--size``,
 64x64; 24x24 with ``--quick``) for every render that is timed and every image error
@@ -41,7 +41,7 @@ Sweeps (SH bands 4 unless stated):
 - weighted against unweighted: ``[fit] weights = "views"`` (channel weights from the
   sun12 light) beside ``"none"`` for global, local and MLS at their best placement and
   for the Tucker fields;
-- the octree (``[fit] model = "octree"``, `shfit.octree`: the local model's cells refined
+- the octree (``[fit] model = "octree"``, `shfit.fields.octree`: the local model's cells refined
   by the held-out weighted residual) at the fixed count and the local model's best
   placement, unweighted and weighted;
 - Tucker fields in float16 (`TUCKER_RANKS`): factorised from the swept 64-node grid
@@ -126,15 +126,17 @@ from _common import (
     write_text,
 )
 
-from shfit import lighting, metrics, render
-from shfit.config import config_from_dict, config_to_dict, load_config
-from shfit.dense import dense_field, dense_grid_sweep
-from shfit.experiment import fit_model
-from shfit.fit import fit_polynomial
-from shfit.plots import pareto_front
+from shfit.app.config import config_from_dict, config_to_dict, load_config
+from shfit.app.plots import pareto_front
+from shfit.app.run import fit_model
+from shfit.core import metrics as metrics
+from shfit.fields.dense import dense_field, dense_grid_sweep
+from shfit.fields.poly import fit_polynomial
+from shfit.fields.tucker import grid_shape
+from shfit.render import image as render
 from shfit.sampling import density_samples
-from shfit.tucker import grid_shape
-from shfit.visibility import transfer_at
+from shfit.scene import lighting as lighting
+from shfit.transport.visibility import transfer_at
 
 ROOT = RESULTS.parents[1]
 #: The relighting pair: transfer images rendered once, relit from the first to the second.
@@ -269,7 +271,7 @@ class Bench:
 
     def fitted(self, model, count, bands=4, degree=None, sweep="", strategy=None,
                weights="none", rank=None, grid_nodes=None):
-        """One `shfit.experiment.fit_model` field, measured. ``weights`` is ``[fit]
+        """One `shfit.app.run.fit_model` field, measured. ``weights`` is ``[fit]
         weights`` (with ``"views"``, ``channel_weights = "light"`` of the ``sun12``
         light: it changes Tucker fields only); Tucker fields are stored in float16
         (``rank``, ``grid_nodes``: ``[fit] rank``, ``grid_resolution``)."""
@@ -321,7 +323,7 @@ class Bench:
 
     def dense(self, R, bands=4, sweep="dense"):
         """The swept dense grid with ``R`` nodes on the box's long axis (the others in
-        proportion: cubic cells, `shfit.tucker.grid_shape`)."""
+        proportion: cubic cells, `shfit.fields.tucker.grid_shape`)."""
         sc = self.sc
         res = grid_shape(sc.volume.bbox_min, sc.volume.bbox_max, R)
         t = timed(lambda: dense_field(sc.volume, res, bands, method="sweep", **sc.tkw),
@@ -435,7 +437,7 @@ def mitsuba_compare(sc, cam, env, flip_target, relight_s, fresh_s, ti_s, a) -> d
     try:  # Mitsuba is optional: the comparison is reported as unavailable without it
         import mitsuba  # noqa: F401
 
-        from shfit import mitsuba as sm  # noqa: F401
+        from shfit.interop import mitsuba as sm  # noqa: F401
     except ImportError as e:
         return dict(available=False, reason=f"mitsuba does not import: {e}")
     try:
@@ -1026,7 +1028,7 @@ def main(argv=None):
             if w == "none" and rank == (TUCKER_RANKS_QUICK if q else TUCKER_RANKS)[-1]:
                 keep[f"tucker@{'x'.join(map(str, rank))}"] = (f, 4)
     # The local model's cells refined as an octree by the held-out weighted residual
-    # (`shfit.octree`), at the local model's best placement, unweighted and weighted.
+    # (`shfit.fields.octree`), at the local model's best placement, unweighted and weighted.
     for w in ("none", "views"):
         b.fitted("octree", nfix, sweep="octree", strategy=best_place["local"], weights=w)
     ts_rank = TUCKER_RANKS_QUICK[-1] if q else TUCKER_RANKS[-1]

@@ -34,14 +34,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shfit import render  # noqa: E402
-from shfit.config import load_config  # noqa: E402
-from shfit.dense import dense_field  # noqa: E402
-from shfit.experiment import RunSetup, dense_resolution  # noqa: E402
-from shfit.fit import fit_polynomial  # noqa: E402
+from shfit.app.config import load_config  # noqa: E402
+from shfit.app.run import RunSetup, dense_resolution  # noqa: E402
+from shfit.fields.dense import dense_field  # noqa: E402
+from shfit.fields.poly import fit_polynomial  # noqa: E402
+from shfit.render import image as render  # noqa: E402
 from shfit.sampling import density_samples  # noqa: E402
-from shfit.sun import Sun, sun_grid  # noqa: E402
-from shfit.visibility import transfer_at  # noqa: E402
+from shfit.transport.sun import Sun, sun_grid  # noqa: E402
+from shfit.transport.visibility import transfer_at  # noqa: E402
 
 #: The second sun of the re-lighting test (the config's is [0.5, -0.4, 0.75]).
 NEW_SUN_DIR = (-0.6, 0.3, 0.55)

@@ -7,11 +7,11 @@ table.
 
 Units. A *lookup* is one trilinear density evaluation (eight gathers and seven
 lerps). For `transfer_at` the count is ``Σ_rays ceil(len_inside_box / step)``
-(`shfit.visibility.count_lookups`): the midpoints the march actually needs; block
+(`shfit.transport.visibility.count_lookups`): the midpoints the march actually needs; block
 padding (rays of a block that finished before the block's longest) is not counted.
 ``full_steps`` is also given: points x directions x ceil(diag / step), the count the
 naive fixed-trip march pays whatever the ray's length (the old figure). For the swept
-dense grid, lookups are nodes x Σ_dirs substeps (`shfit.visibility.sweep_lookups`;
+dense grid, lookups are nodes x Σ_dirs substeps (`shfit.transport.visibility.sweep_lookups`;
 plus one bilinear slice lookup per node and direction, not counted);
 ``march_equiv_Mps`` is the naive march's lookup count for the same grid divided by
 the sweep's time.
@@ -37,19 +37,19 @@ Thick cloud (``thick``): sphere_cloud 64^3 at sigma_scale 12 (the default) and 4
 points drawn proportional to density (`shfit.sampling.density_samples`), 256
 directions, 4 bands, the current march against the one of git revision
 ``--baseline-rev`` (loaded from git into a side module, same process, interleaved
-repeats). ``lookups_done`` is `shfit.visibility.march_lookups` (steps inside the
+repeats). ``lookups_done`` is `shfit.transport.visibility.march_lookups` (steps inside the
 occupied box up to the cutoff; the baseline's is `count_lookups`, all steps to the box
 exit); ``Mlookups_per_s`` divides each march's own lookups by its time, ``points_per_s``
 is what users feel.
 
-Reference render (``reference``): `shfit.render.render_reference` at 64x64 on
+Reference render (``reference``): `shfit.render.image.render_reference` at 64x64 on
 ``make_scene("sphere_cloud", 64)``, 512 directions, the bench_render camera and sky,
-with the current ``transmittance`` and the baseline's (patched into `shfit.visibility`).
+with the current ``transmittance`` and the baseline's (patched into `shfit.transport.visibility`).
 
 The machine is shared: ``os.getloadavg()`` is recorded beside the numbers.
 
 Machine: whatever runs it (recorded in the JSON); the figures quoted in the module
-docstring of `shfit.visibility` come from the 2-core CPU box.
+docstring of `shfit.transport.visibility` come from the 2-core CPU box.
 """
 
 from __future__ import annotations
@@ -79,25 +79,27 @@ from _common import (
     write_json,
 )
 
-from shfit import lighting, render
-from shfit import visibility as vis
+from shfit.core.sh import sphere_rule
+from shfit.render import image as render
 from shfit.sampling import density_samples
-from shfit.scenes import PAPER_RESOLUTION, make_scene
-from shfit.sh import sphere_rule
+from shfit.scene import lighting as lighting
+from shfit.scene.scenes import PAPER_RESOLUTION, make_scene
+from shfit.transport import visibility as vis
 
 #: The march before early termination and empty-space skipping.
 BASELINE_REV = "4d3d8cd"
 
 
 def load_baseline(rev):
-    """`shfit.visibility` as of git revision ``rev``, as module ``shfit._vis_baseline``."""
-    src = subprocess.check_output(["git", "show", f"{rev}:shfit/visibility.py"], cwd=ROOT,
+    """`shfit.transport.visibility` as of git revision ``rev``, as module
+    ``shfit._vis_baseline``."""
+    src = subprocess.check_output(["git", "show", f"{rev}:shfit/transport/visibility.py"], cwd=ROOT,
                                   text=True)
     spec = importlib.util.spec_from_loader("shfit._vis_baseline", loader=None)
     mod = importlib.util.module_from_spec(spec)
     mod.__package__ = "shfit"
     sys.modules[mod.__name__] = mod
-    exec(compile(src, f"shfit/visibility.py@{rev}", "exec"), mod.__dict__)
+    exec(compile(src, f"shfit/transport/visibility.py@{rev}", "exec"), mod.__dict__)
     return mod
 
 

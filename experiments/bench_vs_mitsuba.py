@@ -9,7 +9,7 @@ reference below costs four references, minutes each on 2 busy cores). Measured:
   each pixel centre; Mitsuba's film box-filters each pixel (the average over its
   footprint). Our methods are scored against our reference (`render_reference`, pixel
   centres); Mitsuba's images against the *pixel-averaged* reference
-  (`shfit.mitsuba.pixel_average_reference`: our reference on a 2x2 sub-pixel grid,
+  (`shfit.interop.mitsuba.pixel_average_reference`: our reference on a 2x2 sub-pixel grid,
   box-filtered), so neither pays for the other's pixel definition. Mitsuba's own
   high-spp image is scored against both (``pixel_definition``: it agrees with the
   pixel average, not with the centres; tests/test_mitsuba.py pins the agreement).
@@ -31,7 +31,7 @@ reference below costs four references, minutes each on 2 busy cores). Measured:
   the break-even number of relights ``N* = transfer / (Mitsuba - relight)`` after which
   transfer images plus N relights cost less than N Mitsuba renders.
 
-Errors: `shfit.metrics.image_error` (relative MSE, PSNR, HDR-FLIP of the image clamped
+Errors: `shfit.core.metrics.image_error` (relative MSE, PSNR, HDR-FLIP of the image clamped
 at zero). Every table row that reports an error records ``timed_size`` and
 ``error_size`` (equal). Output: ``experiments/results/bench_vs_mitsuba.json`` (atomic)
 and ``bench_vs_mitsuba.png`` (error against time, log-log); ``--quick`` writes
@@ -66,13 +66,13 @@ from _common import (
     write_json,
 )
 
-from shfit import mitsuba as sm
 from shfit import transfer_at
-from shfit.dense import dense_field
-from shfit.fit import fit_local
-from shfit.io import load_volume
-from shfit.lighting import project_sh, sky
-from shfit.render import (
+from shfit.core.volume import normalized_box, resampled, y_up_to_z_up
+from shfit.fields.dense import dense_field
+from shfit.fields.poly import fit_local
+from shfit.interop import mitsuba as sm
+from shfit.io.volumes import load_volume
+from shfit.render.image import (
     Camera,
     bare_march,
     build_occupancy,
@@ -83,8 +83,8 @@ from shfit.render import (
     transfer_images,
 )
 from shfit.sampling import density_samples
-from shfit.scenes import make_scene
-from shfit.volume import normalized_box, resampled, y_up_to_z_up
+from shfit.scene.lighting import project_sh, sky
+from shfit.scene.scenes import make_scene
 
 #: Sub-pixels per axis of the pixel-averaged reference (Mitsuba's box filter); its
 #: residual footprint error is O(h^2 / (24 s^2)) of the image's Laplacian.

@@ -26,7 +26,7 @@ medium covers:
 - ``sensitivity``: the global difference with the bounces left out, in the same unit.
 
 g = -0.3 (``--g``, not in the tests): bounces 2..N with the isotropic phase in the medium
-as it is (`shfit.multiscatter`: no negative forward peak), the stated approximation's
+as it is (`shfit.fields.multiscatter`: no negative forward peak), the stated approximation's
 measured error.
 
 ``--quick``: the blob only, 16 x 64 spp. ``--grid N``: the bounce grid at ``N`` nodes a
@@ -56,8 +56,8 @@ BOUNCE_FLOOR = 0.05
 
 def measure(tm, scene: str, g: float, bounces: int, seeds: int, spp: int,
             grid: int | None = None) -> dict:
-    from shfit import mitsuba as sm
-    from shfit.sun import Sun
+    from shfit.interop import mitsuba as sm
+    from shfit.transport.sun import Sun
 
     vol = tm.MS_SCENES[scene]()
     env, sun = tm._sky(sun=False), Sun(tm.SUN_DIR, tm.SUN_IRRADIANCE)

@@ -27,7 +27,7 @@ Both modes also *print* (never fail on) a provenance flag for each result a bloc
   (``git diff --name-only <commit> HEAD -- <modules>``; the flag names them). The
   modules a result measures (`measured_modules`) are the ``shfit/`` modules reachable
   by imports from the script that wrote it (its ``machine.command``: ``bench_x.py`` is
-  ``experiments/bench_x.py``, ``shfit ...`` is ``shfit/cli.py``), read with `ast`
+  ``experiments/bench_x.py``, ``shfit ...`` is ``shfit/app/cli.py``), read with `ast`
   (no import runs): the script's own imports, those of the ``experiments/`` helpers it
   imports (``_common.py``), and, transitively, each ``shfit`` module's imports, at
   module level or inside a function. A name imported from the package
@@ -190,10 +190,10 @@ def _same_code(commit: str, path: str) -> bool:
 def script_of(name: str, d: dict) -> Path:
     """The script whose imports say what result ``name`` measures: the first word of its
     ``machine.command`` (``bench_x.py`` -> ``experiments/bench_x.py``; ``shfit`` ->
-    ``shfit/cli.py``), else ``experiments/<name>.py``."""
+    ``shfit/app/cli.py``), else ``experiments/<name>.py``."""
     cmd = provenance(d).get("command") or ""
     first = cmd.split()[0] if cmd.split() else ""
-    if first in ("shfit", "shfit.cli") or name == "default_metrics":
+    if first in ("shfit", "shfit.app.cli") or name == "default_metrics":
         return ROOT / "shfit" / "cli.py"
     if first.endswith(".py"):
         return ROOT / "experiments" / Path(first).name
@@ -201,8 +201,8 @@ def script_of(name: str, d: dict) -> Path:
 
 
 def _module_path(module: str) -> Path | None:
-    """The file of a dotted module under the root (``shfit.render`` ->
-    ``shfit/render.py`` or ``shfit/render/__init__.py``), None when there is none."""
+    """The file of a dotted module under the root (``shfit.render.image`` ->
+    ``shfit/render/image.py`` or ``shfit/render/__init__.py``), None when there is none."""
     base = ROOT.joinpath(*module.split("."))
     for p in (base.with_suffix(".py"), base / "__init__.py"):
         if p.is_file():
@@ -309,7 +309,7 @@ def fnum(x, spec=".3g", none="-") -> str:
 
 
 def fbytes(n) -> str:
-    # shfit.cache.format_bytes's rule, kept here: report.py imports no shfit (no jax)
+    # shfit.app.cache.format_bytes's rule, kept here: report.py imports no shfit (no jax)
     if n is None:
         return "-"
     for unit in ("B", "kB", "MB", "GB"):
@@ -1054,7 +1054,7 @@ def record_default(out: Path) -> None:
     from _common import finish_facts, machine_facts, write_json  # jax: only here
 
     facts = machine_facts()
-    cmd = [sys.executable, "-m", "shfit.cli", "run", "configs/default.toml", "--out",
+    cmd = [sys.executable, "-m", "shfit.app.cli", "run", "configs/default.toml", "--out",
            str(out)]
     facts["command"] = "shfit run configs/default.toml --out " + str(out)
     r = subprocess.run(cmd, cwd=ROOT)

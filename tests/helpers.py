@@ -17,7 +17,7 @@ A zoo of least-squares fitting problems with an independent float64 reference.
 Each case builds sample positions and smooth target values in numpy float64; the
 reference is ``numpy.linalg.lstsq`` (SVD, minimum norm) on a Legendre Vandermonde
 matrix built by numpy (`numpy.polynomial.legendre.legvander3d`, total degree
-selected), over coordinates normalised independently of `shfit.fit` (centred on the
+selected), over coordinates normalised independently of `shfit.fields.poly` (centred on the
 mean, scaled by the largest deviation; flat axes left unscaled). The *fitted values*
 of a total-degree-d least-squares fit do not depend on the basis or the affine
 normalisation (they are the orthogonal projection onto the same space), so they are
@@ -56,12 +56,12 @@ import numpy as np
 import pytest
 from numpy.polynomial import legendre
 
-from shfit import lighting as L
-from shfit.camera import Camera
-from shfit.fields import DenseGrid
-from shfit.fit import fit_local, fit_mls, fit_polynomial, fit_polynomial_in_box
-from shfit.scenes import make_scene
-from shfit.volume import Volume
+from shfit.core.camera import Camera
+from shfit.core.volume import Volume
+from shfit.fields.base import DenseGrid
+from shfit.fields.poly import fit_local, fit_mls, fit_polynomial, fit_polynomial_in_box
+from shfit.scene import lighting as L
+from shfit.scene.scenes import make_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = (ROOT / ".." / "shared" / "data").resolve()
@@ -215,7 +215,7 @@ def small_cloud():
 
 def standin_fit(degree: int, ridge: float = 1e-8):
     """A ``fit_fn`` for adaptive placement: the smooth ridge Legendre fit over the
-    samples' box (`shfit.fit.fit_polynomial_in_box`, the refinement's fit), fast in
+    samples' box (`shfit.fields.poly.fit_polynomial_in_box`, the refinement's fit), fast in
     eager mode and without validation."""
     def fit(points, values):
         lo, hi = points.min(0) - 1e-3, points.max(0) + 1e-3
@@ -269,7 +269,7 @@ def fitted_field(name, vol, bands=2):
 
 
 def np_trilinear(grid, lo, hi, points, outside_zero=True):
-    """Independent float64 numpy reference of `shfit.volume.trilinear`: the eight
+    """Independent float64 numpy reference of `shfit.core.volume.trilinear`: the eight
     corners' weights ``prod((1 - f) or f)`` summed, centres at ``lo + (i + 0.5) h``,
     the coordinate clamped to the outermost centres, zero outside ``[lo, hi]``."""
     grid = np.asarray(grid, np.float64)

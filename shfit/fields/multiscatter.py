@@ -1,0 +1,411 @@
+"""Multiple scattering on a dense grid: the one-bounce operator iterated, for an
+isotropic phase and, by the similarity relation, for Henyey-Greenstein (docs/design.md,
+physics: ``[render] bounces``).
+
+**Transfer after n bounces.** With ``σ_s = α σ_t`` and an isotropic phase, single
+scattering is ``L_s^{(1)}(x) = σ_s(x)/(4π) Σ_k l_k t_k^{(1)}(x)`` with the visibility
+transfer ``t^{(1)}`` (`shfit.fields.dense.dense_grid_sweep`). Light scattered once more reaches
+``x`` from every direction ``ω`` after its own attenuation, so the next bounce's
+transfer is
+
+    t^{(n+1)}(x) = ∫ dω ∫_0^∞ e^{-τ(x, x + sω)} σ_s(x + sω) t^{(n)}(x + sω) / (4π) ds
+
+and ``L_s = σ_s/(4π) Σ_k l_k Σ_{n<=N} t_k^{(n)}``: still linear in the light's SH, so a
+render of ``Σ_n t^{(n)}`` is the usual one (a `shfit.fields.base.DenseGrid`) and relighting
+keeps working. The sun's bounces use the same operator seeded by its direct term
+``T(x → sun)`` (one more channel: its first bounce is ``E T / (4π)``).
+
+**Anisotropic phase** (HG ``g != 0``, `bounces_transfer`): single scattering stays
+exact (the HG phase against the true visibility, `shfit.scene.phase`); bounces ``2..N`` use
+the *similarity relation* in its delta-Eddington form. HG is replaced, for the light
+between the first and the last scattering event, by ``p ≈ f δ(forward) + (1 - f)/(4π)``
+with ``f = g`` (same normalisation, same mean cosine ``g``). A forward delta event does
+not change the light, so transport under that phase is exactly transport in the
+*reduced medium* (`reduced_medium`) ``σ_t* = σ_t - f σ_s``, ``σ_s* = (1 - f) σ_s`` with
+the isotropic phase: the operator above on ``σ_t*, σ_s*`` (``K*``). In that medium the
+unscattered-or-forward-scattered ("direct") light has the transfer ``t*`` (the visibility
+transfer of ``σ_t*``; ``T*`` for the sun) and the light that scattered ``m`` times
+(isotropically) ``u^{(m+1)} = (K*)^m t*``. At the last event, at a camera-ray sample of
+the *true* medium (true ``σ_t`` along the camera ray, true ``σ_s``):
+
+- the direct part is still directional: ``t*`` is shaded with the exact HG phase like
+  single scattering, and the first bounce ``t`` is exact, so bounces add the *forward*
+  transfer ``t* - t >= 0`` (``T* - T`` for the sun) shaded with HG (`Bounces.forward`:
+  folded into a single-scattering field, it shares its phase and its effective light);
+- the rest is nearly isotropic (its fluence is what the similarity relation preserves:
+  the diffusion equations of the true and reduced media coincide, ``D = 1/(3 σ_t*)``
+  and the same ``σ_a``): ``Σ_{n=2..N} u^{(n)}`` shaded with the isotropic phase,
+  ``σ_s/(4π) Σ_k l_k u_k`` (`Bounces.diffuse`).
+
+Both are linear in the light (relighting keeps working); the diffuse part needs its own
+isotropic render (`ms_image`) when ``g != 0``. The bounce count ``N`` counts the reduced
+medium's isotropic events (the forward transfer, with any number of forward events, is
+part of bounce 2), so a truncated ``N`` holds some paths with more than ``N`` true HG
+events: against Mitsuba's ``max_depth = N + 1`` this is part of the approximation's
+measured error (below). At ``g = 0``, ``f = 0``: the reduced medium is the medium,
+``forward`` vanishes and the result is the isotropic one above exactly. For ``g < 0`` a
+negative forward peak would make ``p`` negative, so ``f = max(g, 0) = 0``: bounces
+``2..N`` with the isotropic phase in the medium as it is (a stated approximation,
+measured below).
+
+**The sweep** (`bounce`). For each direction of a sphere rule (the dense grid's
+directions and weights), the inner integral ``I(x) = ∫_0^Δ e^{-τ(s)} σ_s t^{(n)}(x + sω)
+/(4π) ds + e^{-τ(Δ)} I(x + Δω)`` is swept over the grid's node slices along the
+direction's dominant axis, from the exit side, exactly as the dense transfer's
+optical-depth sweep (`shfit.fields.dense`): ``τ(Δ)`` by the same midpoint substeps through the
+density, the landing point ``x + Δω`` bilinear in the next slice (for ``I`` and for
+``t^{(n)}`` alike). Over the segment the transfer ``t^{(n)}`` is taken linear in the
+*optical depth* between its two ends (linear-in-τ short characteristics): with
+``σ_s ds = α dτ`` the segment's source integral is exactly ``α/(4π) (t_0 (1 - e^{-τ(Δ)})
++ (t_1 - t_0) ∫_0^{τ(Δ)} e^{-τ} τ/τ(Δ) dτ)``. In an optically thick cloud the first
+bounce's source ``σ_s t^{(1)}`` lives in a skin thinner than a cell (a node outside
+the cloud has ``σ_s = 0``, one inside ``t^{(1)} ≈ 0``), which a source sampled at the
+nodes and taken linear in distance misses; taken linear in ``τ``, ``t`` changes only
+where the medium is and the skin's ``∫ σ_s e^{-τ} ds`` is exact. The interpolation
+diffuses ``I`` across the direction by ``O(h)`` over the sweep, as the dense transfer
+does.
+
+Scalar albedo only (an RGB albedo would make every bounce's transfer a ``(K, 3)``
+matrix per node).
+
+**Measured** (2-core CPU shared at load ~10, float32; tests/test_mitsuba.py for the
+agreement). A bounce of the 24^3 Gaussian blob with 16 SH + 1 sun channels over 128
+directions takes 0.2-0.5 s after a 12 s compile; 32^3 x 17 channels x 256 directions
+3.9 s. At albedo 0.99 under the sky and a direct sun, the image of N bounces differs
+from that of 8 by 20% (N = 1, single scattering), 11%, 6.7%, 4.0%, 2.4%, 1.3%, 0.5%
+(N = 7) of the mean radiance over the blob (mean absolute difference; measured with
+the source taken linear in distance, before the ``τ``-linear form moved the blob's
+bounce light by under 4%: `experiments/bench_bounces.py` has both clouds' figures with
+it). With ``g > 0``
+a run pays two dense sweeps (``t`` and ``t*``) before the bounces and one more render
+pass (the diffuse part's isotropic one).
+
+Against Mitsuba 3 ``volpath`` (``max_depth = N + 1``, 16 seeds x 256 spp,
+`experiments/mitsuba_allowances.py`; 16^3 volumes on a 16^3 grid of 64 directions, 16^2
+pixels, albedo 0.99, sky and direct sun; the summed difference over the covered pixels
+as a fraction of our bounces' light, Mitsuba's standard error 0.2-0.4% of it).
+Isotropic: N = 2 Gaussian blob -0.8%, sphere_cloud -3.6%, Disney cloud -4.2%; N = 8
+-2.2%, -4.1%, -3.0%. With the source ``σ_s t`` sampled at the nodes and taken linear in
+distance (the sweep before, b1a37be) the clouds' N = 2 (procedural / Disney) was
+-39% / -11% at a 16^3 grid, -10% / -6.8% at 24^3, -6.7% / -5.3% at 32^3 (first order);
+with ``τ``-linear transfer -3.6% / -4.2%, -4.0% / -4.2%, -3.6% / -4.1%: what remains
+does not shrink with the grid spacing (`experiments/mitsuba_allowances.py --scenes
+sphere_cloud,wdas_cloud --g 0 --bounces 2 --grid N`; the old sweep with ``PYTHONPATH``
+at a worktree of b1a37be). On the homogeneous ball (optically thin per cell,
+tests/test_multiscatter.py) the ``τ``-linear form is 2 points worse than the
+distance-linear one at 16^3 (max 7.3% against 4.9%), both converging (2.3% / 1.5% at
+32^3). HG g = 0.6 by the similarity relation, N = 8: -14.8% (blob), +4.1%
+(sphere_cloud), -0.5% (Disney cloud); N = 2: +35%, +53%, +51% (unchanged by the
+sweep's form: it is the approximation's). At small N the approximation is too bright
+because N counts the reduced medium's isotropic events (the forward part and the
+reduced legs carry paths of more true events than ``max_depth`` allows); by N = 8 that
+is gone and what remains is the similarity relation's own error. HG g = -0.3 (bounces
+2..N isotropic, single scattering exact HG): +6.5%, +6.8%, +2.5% at N = 2 and +6.5%,
++6.3%, +6.7% at N = 8 (the backward phase sends less light deeper than the isotropic
+one assumes).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from shfit.core.sh import sphere_rule
+from shfit.core.volume import Volume, default_step, flat_lookup, padded_flat, ray_box
+from shfit.fields.base import DenseGrid
+from shfit.scene.phase import check_g
+from shfit.transport.sun import SunGrid, SunTransmittance, sun_transmittance_grid
+from shfit.transport.sweep import check_resolution, dense_grid_sweep, grid_points
+from shfit.transport.visibility import DEFAULT_DIRECTIONS
+
+__all__ = ["bounce", "Bounces", "SunFittedBounces", "bounces_transfer", "reduced_medium",
+           "multiple_scattering", "scalar_albedo", "ms_fields"]
+
+_FOUR_PI = 4.0 * np.pi
+
+
+class SunFittedBounces(SunTransmittance):
+    """A fitted field ``field`` (``eval(points) -> (n, 1)``) of the sun's channel with
+    bounces in it (``T`` plus bounce transfer, or the diffuse bounces alone), clamped at
+    0 only: unlike ``T`` itself (`shfit.transport.sun.SunFitted`, clamped to ``[0, 1]``) the
+    fluence of scattered sunlight per unit irradiance may exceed 1."""
+
+    field: Any
+
+    def eval(self, points):
+        v = self.field.eval(points)
+        return jnp.maximum(jnp.reshape(v, v.shape[:1]), 0.0)
+
+    @property
+    def storage_bytes(self) -> int:
+        return int(self.field.storage_bytes)
+
+
+def scalar_albedo(volume: Volume, who: str = "multiple_scattering") -> float:
+    """The volume's albedo as one number (its RGB channels must be equal)."""
+    a = np.broadcast_to(np.asarray(volume.albedo, np.float64), (3,))
+    if not np.allclose(a, a[0], rtol=0, atol=1e-12):
+        raise ValueError(f"{who}: multiple scattering needs a scalar albedo; got"
+                         f" {a.tolist()}")
+    return float(a[0])
+
+
+def _seg_weights(od):
+    """``a = ∫_0^1 e^{-od u} du`` and ``b = ∫_0^1 e^{-od u} u du`` (series near 0)."""
+    small = od < 1e-3
+    o = jnp.where(small, 1.0, od)
+    e = jnp.exp(-o)
+    a = jnp.where(small, 1 - od / 2 + od * od / 6, -jnp.expm1(-o) / o)
+    b = jnp.where(small, 0.5 - od / 3 + od * od / 8, (1 - e * (1 + o)) / (o * o))
+    return a, b
+
+
+def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha):
+    """``Σ_d w_d I_d`` for the directions ``dirs (G, 3)`` of dominant axis ``axis``
+    (``trans (gx, gy, gz, C)`` the transfer ``t^{(n)}`` at the nodes, ``alpha`` the
+    albedo): ``(gx, gy, gz, C)``."""
+    dt = dirs.dtype
+    lo, hi = volume.bbox_min, volume.bbox_max
+    cell = (hi - lo) / jnp.asarray(res, dt)
+    perm = (axis,) + tuple(a for a in range(3) if a != axis)
+    inv = tuple(int(i) for i in np.argsort(perm))
+    ra, rb, rc = (res[a] for a in perm)
+    C = trans.shape[-1]
+    g = grid_points(volume, res).astype(dt).transpose(perm + (3,))
+    st = ((g - lo) / volume.voxel_size - 0.5).reshape(-1, 3).T
+    b_ax, c_ax = perm[1], perm[2]
+    S = trans.transpose(perm + (3,))  # (ra, rb, rc, C)
+    pad = 2
+    scale = jnp.asarray(alpha / _FOUR_PI, dt)
+
+    def one_dir(acc, xs):
+        d, sign, wd = xs
+        delta = cell[axis] / jnp.abs(d[axis])
+        _, tf = ray_box(g, d, lo, hi)
+        seg_len = jnp.clip(jnp.minimum(tf, delta), 0.0, None).reshape(-1)
+        n_sub = jnp.ceil(delta / step).astype(jnp.int32)
+        hs = seg_len / n_sub.astype(dt)
+        dvs = jnp.broadcast_to((d / volume.voxel_size)[:, None], st.shape)
+
+        def sub(j, acc_s):
+            return acc_s + hs * flat_lookup(flat, volume.shape, st, dvs, (j + 0.5) * hs)
+
+        od = volume.sigma_scale * jax.lax.fori_loop(0, n_sub, sub, jnp.zeros(ra * rb * rc, dt))
+        od = od.reshape(ra, rb, rc)
+        alive = (tf > delta).astype(dt)
+        up = sign > 0
+
+        def flip(a):
+            return jnp.where(up, a[::-1], a)
+
+        od, alive, Sd = flip(od), flip(alive), flip(S)
+        ob = delta * d[b_ax] / cell[b_ax]
+        oc = delta * d[c_ax] / cell[c_ax]
+        ib, ic = jnp.floor(ob), jnp.floor(oc)
+        fb, fc = ob - ib, oc - ic
+        ib, ic = ib.astype(jnp.int32) + pad, ic.astype(jnp.int32) + pad
+
+        def bilinear(prev):  # (rb, rc, C) at the landing points
+            P = jnp.pad(prev, ((pad, pad + 1), (pad, pad + 1), (0, 0)), mode="edge")
+
+            def sh(db, dc):
+                return jax.lax.dynamic_slice(P, (ib + db, ic + dc, 0), (rb, rc, C))
+
+            return ((1 - fb) * ((1 - fc) * sh(0, 0) + fc * sh(0, 1))
+                    + fb * ((1 - fc) * sh(1, 0) + fc * sh(1, 1)))
+
+        def slice_step(carry, xs):
+            prev_I, prev_t = carry
+            o, al, t0 = xs
+            # the landing point's transfer; past the box exit, the node's own (constant)
+            t1 = jnp.where(al[..., None] > 0, bilinear(prev_t), t0)
+            # t linear in the optical depth along the segment, against σ_s e^{-τ} ds =
+            # α e^{-τ} dτ: α/(4π) (t0 ∫_0^o e^{-τ} dτ + (t1 - t0) ∫_0^o e^{-τ} τ/o dτ)
+            a, b = _seg_weights(o)
+            seg = scale * o[..., None] * (t0 * a[..., None] + (t1 - t0) * b[..., None])
+            I = seg + (al * jnp.exp(-o))[..., None] * bilinear(prev_I)
+            return (I, t0), I
+
+        zero = jnp.zeros((rb, rc, C), dt)
+        _, I = jax.lax.scan(slice_step, (zero, zero), (od, alive, Sd))
+        return acc + wd * flip(I), None
+
+    acc, _ = jax.lax.scan(one_dir, jnp.zeros((ra, rb, rc, C), dt), (dirs, signs, w))
+    return acc.transpose(inv + (3,))
+
+
+@functools.partial(jax.jit, static_argnames=("res", "groups"))
+def _bounce_jit(volume, trans, alpha, dirs, weights, step, res, groups):
+    flat = padded_flat(volume.density)
+    out = jnp.zeros_like(trans)
+    for axis, idx in groups:
+        idx = np.asarray(idx)
+        d = dirs[idx]
+        out = out + _bounce_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]),
+                                 weights[idx], trans, jnp.asarray(step, dirs.dtype), alpha)
+    return out
+
+
+def _groups(volume, res, dirs):
+    d = np.asarray(dirs, np.float64)
+    cell = (np.asarray(volume.bbox_max, np.float64) - np.asarray(volume.bbox_min, np.float64)) \
+        / np.asarray(res)
+    dom = np.argmax(np.abs(d) / cell, axis=1)
+    return tuple((a, tuple(int(i) for i in np.nonzero(dom == a)[0]))
+                 for a in range(3) if np.any(dom == a))
+
+
+def bounce(volume: Volume, transfer: Float[Array, "gx gy gz C"], *,
+           directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
+           rule: str = "fibonacci") -> Float[Array, "gx gy gz C"]:
+    """One application of the bounce operator (module docstring): ``t^{(n+1)}`` from
+    ``t^{(n)}`` on the same cell-centred grid over the volume's box (any number of
+    channels ``C``: SH coefficients, a sun channel)."""
+    transfer = jnp.asarray(transfer)
+    res = check_resolution(transfer.shape[:3])
+    alpha = scalar_albedo(volume, "bounce")
+    step = default_step(volume, step)
+    dt = transfer.dtype
+    dirs, w = sphere_rule(int(directions), rule, dt)
+    return _bounce_jit(volume, transfer, jnp.asarray(alpha, dt), dirs, w, step, res,
+                       _groups(volume, res, dirs))
+
+
+def reduced_medium(volume: Volume, phase_g: float) -> Volume:
+    """The similarity relation's reduced medium (module docstring, anisotropic phase):
+    forward fraction ``f = max(g, 0)``, ``σ_t* = σ_t - f σ_s`` (``sigma_scale`` times
+    ``1 - f α``) and ``σ_s* = (1 - f) σ_s`` (albedo ``α (1 - f) / (1 - f α)``), with the
+    isotropic phase; the volume itself when ``f = 0``."""
+    f = max(check_g(phase_g, "reduced_medium(phase_g)"), 0.0)
+    if f == 0.0:
+        return volume
+    a = scalar_albedo(volume, "reduced_medium")
+    return volume.replace(sigma_scale=float(volume.sigma_scale) * (1.0 - f * a),
+                          albedo=a * (1.0 - f) / (1.0 - f * a))
+
+
+class Bounces(NamedTuple):
+    """The transfer of bounces ``2..N`` on a dense grid (`bounces_transfer`), each
+    ``(gx, gy, gz, K[+1])`` (the last channel the direct sun's, when asked).
+
+    ``diffuse``: ``Σ_{n=2..N} u^{(n)}``, rendered with the *isotropic* phase
+    (`ms_image`); ``forward``: ``t* - t`` (and ``T* - T`` for the sun), the light
+    carried forward by the phase's forward peak, rendered with the *HG* phase like
+    single scattering (`ms_image` with ``phase_g``), or None when ``f = 0`` (``g <= 0``)
+    or ``N = 1``; ``per_bounce``: each ``u^{(n)}``, ``n = 2..N``.
+    """
+
+    diffuse: Array
+    forward: Array | None
+    per_bounce: list
+
+
+def bounces_transfer(volume: Volume, resolution, bands: int, bounces: int, *,
+                     phase_g: float = 0.0, sun_dir=None,
+                     directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
+                     rule: str = "fibonacci", first=None) -> Bounces:
+    """The transfer of bounces ``2..N`` for any HG ``phase_g`` (module docstring).
+
+    Args:
+        volume: the medium (scalar albedo).
+        resolution: an int or ``(gx, gy, gz)`` (cell-centred nodes over the box).
+        bands: SH bands; bounces: ``N >= 1`` (1 gives zeros: single scattering only).
+        phase_g: the HG asymmetry in ``(-1, 1)``; ``g > 0`` uses the similarity
+            relation (the reduced medium, `reduced_medium`), ``g <= 0`` the medium as it
+            is with the isotropic phase for bounces ``2..N``.
+        sun_dir: optional ``(3,)`` towards a direct sun: its bounces become one more
+            channel (seeded by `shfit.transport.sun.sun_transmittance_grid` of the reduced
+            medium; ``forward`` then holds ``T* - T`` too).
+        directions, step, rule: the sphere rule and substep, as the dense grid's.
+        first: the reduced medium's single-scattering transfer ``t*`` at the nodes
+            (default `shfit.fields.dense.dense_grid_sweep` with the same rule and step).
+
+    Returns:
+        `Bounces`.
+    """
+    res = check_resolution(resolution)
+    if isinstance(bounces, bool) or int(bounces) != bounces or bounces < 1:
+        raise ValueError(f"bounces_transfer(bounces={bounces!r}): expected an integer >= 1")
+    g = check_g(phase_g, "bounces_transfer(phase_g)")
+    red = reduced_medium(volume, g)
+    kw = dict(directions=directions, step=step, rule=rule)
+
+    def seed(vol):
+        t = dense_grid_sweep(vol, res, bands, **kw)
+        if sun_dir is None:
+            return t
+        T = sun_transmittance_grid(vol, res, sun_dir, step=step)
+        return jnp.concatenate([t, T.astype(t.dtype)[..., None]], axis=-1)
+
+    if first is None:
+        u = seed(red)
+    else:
+        u = jnp.asarray(first)
+        if sun_dir is not None:
+            T = sun_transmittance_grid(red, res, sun_dir, step=step)
+            u = jnp.concatenate([u, T.astype(u.dtype)[..., None]], axis=-1)
+    forward = None
+    if red is not volume and int(bounces) > 1:
+        forward = u - seed(volume)
+    total = jnp.zeros_like(u)
+    per = []
+    for _ in range(int(bounces) - 1):
+        u = bounce(red, u, **kw)
+        per.append(u)
+        total = total + u
+    return Bounces(total, forward, per)
+
+
+def multiple_scattering(volume: Volume, resolution, bands: int, bounces: int, *,
+                        directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
+                        rule: str = "fibonacci", sun_T=None,
+                        first=None) -> tuple[Array, list[Array]]:
+    """The transfer of bounces ``2..N`` on a dense grid for the isotropic phase
+    (`bounces_transfer` at ``g = 0``, whose ``forward`` is None).
+
+    Args:
+        volume: the medium (scalar albedo).
+        resolution: an int or ``(gx, gy, gz)`` (cell-centred nodes over the box).
+        bands: SH bands; bounces: ``N >= 1`` (1 gives zeros: single scattering only).
+        directions, step, rule: the sphere rule and substep, as the dense grid's.
+        sun_T: optional ``(gx, gy, gz)`` transmittance towards a direct sun at the nodes
+            (`shfit.transport.sun.sun_transmittance_grid`): its bounces become one more channel.
+        first: the single-scattering transfer at the nodes (default
+            `shfit.fields.dense.dense_grid_sweep` with the same rule and step).
+
+    Returns:
+        ``(total, per_bounce)``: ``Σ_{n=2..N} t^{(n)}`` ``(gx, gy, gz, K[+1])`` and the
+        list of each ``t^{(n)}`` (for the error each bounce removes).
+    """
+    res = check_resolution(resolution)
+    if isinstance(bounces, bool) or int(bounces) != bounces or bounces < 1:
+        raise ValueError(f"multiple_scattering(bounces={bounces!r}): expected an integer >= 1")
+    t = dense_grid_sweep(volume, res, bands, directions=directions, step=step, rule=rule) \
+        if first is None else jnp.asarray(first)
+    if sun_T is not None:
+        t = jnp.concatenate([t, jnp.asarray(sun_T, t.dtype)[..., None]], axis=-1)
+    out = bounces_transfer(volume, res, bands, bounces, directions=directions, step=step,
+                           rule=rule, first=t)
+    return out.diffuse, out.per_bounce
+
+
+def ms_fields(volume: Volume, grid: Array, bands: int, *, sun=None):
+    """A grid of bounce transfer (`Bounces`' ``diffuse`` or ``forward``,
+    `multiple_scattering`'s ``total``) as fields: a `shfit.fields.base.DenseGrid` of its
+    ``K`` SH channels and, with a direct ``sun``, a `shfit.transport.sun.SunGrid` of its sun
+    channel (the renderer's sun term ``σ_s E p T``: with ``p = 1/(4π)`` the sun's
+    diffuse bounces, with the HG ``p`` its forward part)."""
+
+    K = bands * bands
+    sky = DenseGrid(grid[..., :K], volume.bbox_min, volume.bbox_max)
+    if sun is None:
+        return sky, None
+    if grid.shape[-1] != K + 1:
+        raise ValueError(f"ms_fields: a sun needs the grid's sun channel ({K + 1} channels);"
+                         f" got {grid.shape[-1]}")
+    return sky, SunGrid(grid[..., K], volume.bbox_min, volume.bbox_max)
