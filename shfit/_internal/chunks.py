@@ -1,0 +1,40 @@
+"""The one chunked map: work over the leading (point or pixel) axis in fixed chunks
+with padding, so one compile serves any size, memory stays bounded and results do not
+depend on the chunk size (docs/design.md, "Pipeline"). No Python loop over points."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["num_chunks", "pad_chunks", "chunked_map"]
+
+
+def num_chunks(n: int, chunk: int) -> int:
+    """How many chunks of ``chunk`` rows cover ``n`` rows (at least one)."""
+    return max(1, -(-n // chunk))
+
+
+def pad_chunks(a, chunk: int, fill=None):
+    """``a`` ``(n, ...)`` as ``(num_chunks, chunk, ...)``: padded at the end with
+    ``fill`` (a constant), or with copies of row 0 when ``fill`` is None (padding rows
+    are then real inputs, so nothing in them can go NaN)."""
+    n = a.shape[0]
+    n_ch = num_chunks(n, chunk)
+    pad = n_ch * chunk - n
+    if pad:
+        tail = (jnp.full((pad,) + a.shape[1:], fill, a.dtype) if fill is not None
+                else jnp.broadcast_to(a[:1], (pad,) + a.shape[1:]))
+        a = jnp.concatenate([a, tail], 0)
+    return a.reshape((n_ch, chunk) + a.shape[1:])
+
+
+def chunked_map(fn, points, chunk: int, *extra):
+    """``fn(points_chunk, *extra_chunks)`` over padded chunks of the leading axis
+    (`jax.lax.map`, padding repeats row 0), results (a PyTree of arrays with a leading
+    chunk axis) concatenated and cut back to ``n`` rows."""
+    n = points.shape[0]
+    n_ch = num_chunks(n, chunk)
+    args = (pad_chunks(points, chunk),) + tuple(pad_chunks(e, chunk) for e in extra)
+    out = jax.lax.map(lambda xs: fn(*xs), args)
+    return jax.tree_util.tree_map(lambda o: o.reshape((n_ch * chunk,) + o.shape[2:])[:n], out)
