@@ -4,19 +4,21 @@
 write; its message names the file and the cause (the CLI prints it as one line and exits
 2). `atomic_path` / `atomic_write` write a temporary file in the destination directory and
 `os.replace` it into place, so a crash never leaves a half-written file under the final
-name.
+name. The file that lands has the mode a plain ``open(path, "w")`` would give it: the
+mode of the file it replaces, or for a new file ``0o666`` less the process's umask (the
+temporary file's private ``0o600`` never reaches the final name).
 
-Both are public as ``shfit.io.volumes.ShfitIOError``, ``shfit.io.volumes.atomic_path`` and
-``shfit.io.volumes.atomic_write`` (the names to use); they live here, below every format module
-(`shfit.io.vol`, `shfit.io.vdb`, `shfit.io.images`, and `shfit.io.volumes` above them), so the
-formats can
-use them without an import cycle.
+Both are public as ``shfit.io.ShfitIOError``, ``shfit.io.atomic_path`` and
+``shfit.io.atomic_write``; they live here, below every format module (`shfit.io.vol`,
+`shfit.io.vdb`, `shfit.io.images`, and `shfit.io.volumes` above them), so the formats
+can use them without an import cycle.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,13 +30,37 @@ class ShfitIOError(ValueError):
     """A file could not be read or written; the message names the file and the cause."""
 
 
+def _umask() -> int:
+    """The process's file-mode creation mask, read without changing it where the system
+    says it (Linux ``/proc``), else by setting and restoring it."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _final_mode(path: Path) -> int:
+    """The mode ``open(path, "w")`` leaves: an existing file's own, else 0o666 & ~umask."""
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode)
+    except OSError:
+        return 0o666 & ~_umask()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, *, parents: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; when the block succeeds, move it onto ``path``.
 
     The temporary file lives in the destination directory (so `os.replace` is atomic) and
     keeps ``path``'s suffix (so writers that look at the extension still work). On any
-    exception it is deleted and ``path`` is left untouched.
+    exception it is deleted and ``path`` is left untouched. The final file gets the mode
+    of the file it replaces, or ``0o666`` less the umask (module docstring).
 
     Args:
         path: the final file name.
@@ -53,6 +79,7 @@ def atomic_path(path: str | os.PathLike, *, parents: bool = False) -> Iterator[P
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, _final_mode(path))  # mkstemp's file is 0o600, private to its owner
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
