@@ -27,6 +27,10 @@ package raises for it: `shfit.app.config.ConfigError`, `shfit.app.run.Experiment
 `shfit.io.volumes.ShfitIOError`, and a file that cannot be opened (``FileNotFoundError``,
 ``PermissionError``, ...); any other exception, a ``ValueError`` deep inside a run
 included, is an internal error.
+
+``run``, ``ablate`` and ``invert`` keep JAX's compiled programs in a persistent cache
+(`shfit.app.jaxcache`: ``~/.cache/shfit/jax`` by default, ``SHFIT_JAX_CACHE=DIR`` moves
+it, ``SHFIT_JAX_CACHE=""`` turns it off), so a second run skips most compilation.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ import traceback
 from shfit import __version__
 from shfit.app.ablation import parse_sweeps, run_ablation
 from shfit.app.config import ConfigError, load_config
+from shfit.app.jaxcache import enable_compilation_cache
 from shfit.app.run import ExperimentError, run_experiment
 from shfit.app.viewer import ViewerError, write_viewer
 from shfit.io.info import format_info, volume_info
@@ -124,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_OK
+    if args.command in ("run", "invert", "ablate"):
+        enable_compilation_cache()  # docs/design.md; SHFIT_JAX_CACHE="" turns it off
     try:
         if args.command == "run":
             cfg = load_config(args.config, args.overrides)
