@@ -192,13 +192,13 @@ def test_float16_storage_within_its_bound(tree):
 
 def test_inherited_child_is_its_parents_polynomial():
     """A child too thin to fit takes its parent's polynomial in its own coordinates."""
-    from shfit.fields.octree import _restriction
+    from shfit.fields.octree import restriction
     from shfit.fields.poly import poly_basis
 
     c = np.random.default_rng(5).normal(size=(10, 3))
     u = np.random.default_rng(6).uniform(-1, 1, (200, 3))
     for octant in [(0, 0, 0), (1, 0, 1), (1, 1, 1)]:
-        T = _restriction(2, "legendre", octant)
+        T = restriction(2, "legendre", octant)
         up = u / 2 + (np.asarray(octant) - 0.5) / 2
         parent = np.asarray(poly_basis(jnp.asarray(up, jnp.float32), 2)) @ c
         child = np.asarray(poly_basis(jnp.asarray(u, jnp.float32), 2)) @ (T @ c)
