@@ -115,6 +115,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from shfit._internal.constants import FOUR_PI
 from shfit.core.sh import sphere_rule
 from shfit.core.volume import Volume, default_step, flat_lookup, padded_flat, ray_box
 from shfit.fields.base import DenseGrid
@@ -125,8 +126,6 @@ from shfit.transport.visibility import DEFAULT_DIRECTIONS
 
 __all__ = ["bounce", "Bounces", "SunFittedBounces", "bounces_transfer", "reduced_medium",
            "multiple_scattering", "scalar_albedo", "ms_fields"]
-
-_FOUR_PI = 4.0 * np.pi
 
 
 class SunFittedBounces(SunTransmittance):
@@ -181,7 +180,7 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha):
     b_ax, c_ax = perm[1], perm[2]
     S = trans.transpose(perm + (3,))  # (ra, rb, rc, C)
     pad = 2
-    scale = jnp.asarray(alpha / _FOUR_PI, dt)
+    scale = jnp.asarray(alpha / FOUR_PI, dt)
 
     def one_dir(acc, xs):
         d, sign, wd = xs

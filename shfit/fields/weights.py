@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from shfit._internal.chunks import chunked_map
 from shfit.core.sh import fibonacci_rule
 from shfit.core.volume import Volume, ray_box, sample_density
 from shfit.transport.sweep import grid_points
@@ -112,11 +113,7 @@ def _tau_to_jit(volume, points, target, step, n_steps, chunk):
 
         return jax.lax.fori_loop(0, n_steps, body, jnp.zeros(p.shape[:1], p.dtype))
 
-    n = points.shape[0]
-    n_ch = max(1, -(-n // chunk))
-    pad = n_ch * chunk - n
-    pp = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))]) if pad else points
-    tau = jax.lax.map(fn, pp.reshape(n_ch, chunk, 3)).reshape(-1)[:n]
+    tau = chunked_map(fn, points, chunk)
     return volume.sigma_scale * tau
 
 

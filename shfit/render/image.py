@@ -66,6 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from shfit._internal.constants import FOUR_PI
 from shfit.core.camera import Camera
 from shfit.core.volume import DEFAULT_STEP_VOXELS, Volume, default_step, is_concrete
 from shfit.fields.base import DenseGrid, Exact, TransferField
@@ -125,8 +126,6 @@ __all__ = [
     "DEFAULT_STEP_VOXELS",
     "DEFAULT_REFERENCE_DIRECTIONS",
 ]
-
-_FOUR_PI = 4.0 * math.pi
 
 
 def _check_field(field):
@@ -218,7 +217,7 @@ def _transfer_images_fused(volume, field, light, K, camera, *, step, chunk, occu
     shader = make_lit_shader(field, light, phase_g=phase_g, sun=sun, sun_T=sun_T)
     tau, acc, count = _fused_all(volume, rays, h, chunk, shader, channels)
     H, W = camera.height, camera.width
-    return TransferImages((acc / _FOUR_PI).reshape(H, W, channels),
+    return TransferImages((acc / FOUR_PI).reshape(H, W, channels),
                           jnp.exp(-tau).reshape(H, W),
                           rays.d[: rays.n_pix].reshape(H, W, 3), volume.albedo_rgb, count,
                           has_sun)
@@ -253,7 +252,7 @@ def _render_dense(volume, rays: Rays, h, fn, light_sh, field_chunk, phase_g=0.0,
         t = fn(pts[c0:c0 + field_chunk])
         out.append(t @ light_sh if light_sh is not None else t)
     vals = jnp.concatenate(out)[:M].reshape(w.shape + (-1,))
-    Ls = jnp.sum(w[..., None] * vals, axis=0) / _FOUR_PI
+    Ls = jnp.sum(w[..., None] * vals, axis=0) / FOUR_PI
     return Ls, tau
 
 
@@ -275,16 +274,16 @@ def _render_dense_lit(volume, rays, h, fn, light_sh, field_chunk, g, sun, sun_T)
     vals = vals[:M].reshape(w.shape + (-1,))  # (S, P, K[+1])
     K = light_sh.shape[0]
     if g != 0.0:
-        lp = effective_light(_FOUR_PI * phase_light(light_sh, g, int(round(math.sqrt(K)))),
+        lp = effective_light(FOUR_PI * phase_light(light_sh, g, int(round(math.sqrt(K)))),
                              d)  # (P, K, 3)
         rad = jnp.einsum("spk,pkc->spc", vals[..., :K], lp)
     else:
         rad = vals[..., :K] @ light_sh
     if sun is not None:
-        ps = _FOUR_PI * hg(d @ jnp.asarray(sun.direction, d.dtype), g)[:, None] \
+        ps = FOUR_PI * hg(d @ jnp.asarray(sun.direction, d.dtype), g)[:, None] \
             * jnp.asarray(sun.irradiance, d.dtype)
         rad = rad + vals[..., K:] * ps
-    return jnp.sum(w[..., None] * rad, axis=0) / _FOUR_PI, tau
+    return jnp.sum(w[..., None] * rad, axis=0) / FOUR_PI, tau
 
 
 # --------------------------------------------------------------------------------------

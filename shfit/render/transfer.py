@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from shfit._internal.constants import FOUR_PI
 from shfit.core.camera import Camera
 from shfit.core.volume import Volume, default_step, is_concrete
 from shfit.scene.lighting import Environment, project_sh, sh_radiance
@@ -69,8 +70,6 @@ __all__ = [
 
 #: Samples per transfer-field evaluation chunk (the two-pass path).
 DEFAULT_FIELD_CHUNK = 8192
-
-_FOUR_PI = 4.0 * math.pi
 
 
 class TransferImages(eqx.Module):
@@ -161,7 +160,7 @@ def compose_lit(images: TransferImages, l, bg, M, sun_dir, sun_E, g,
         rad = jnp.einsum("hwk,hwkc->hwc", P[..., :K], effective_light(M, images.dirs))
     if images.has_sun and sun_E is not None:
         p = hg(images.dirs @ sun_dir, g)
-        rad = rad + P[..., K:] * (4 * math.pi * p)[..., None] * sun_E
+        rad = rad + P[..., K:] * (FOUR_PI * p)[..., None] * sun_E
     bgr = background_radiance(bg, l if light_sh is None else light_sh, images.dirs)
     rad = jnp.maximum(rad, 0.0)  # positivity (module docstring)
     return images.albedo * rad + images.t_far[..., None] * bgr
@@ -200,7 +199,7 @@ def relight(images: TransferImages, light_sh: Float[Array, "K 3"] | Environment,
     if g == 0.0 and sun is None and not images.has_sun:
         return compose(images, l, bg)
     dt = images.transfer.dtype
-    M = None if g == 0.0 else 4 * math.pi * phase_light(l, g, bands)
+    M = None if g == 0.0 else FOUR_PI * phase_light(l, g, bands)
     s = None if sun is None else jnp.asarray(sun.direction, dt)
     E = None if sun is None else jnp.asarray(sun.irradiance, dt)
     return compose_lit(images, l, bg, M, s, E, jnp.asarray(g, dt))
@@ -299,7 +298,7 @@ def packed_transfer_images(volume: Volume, fn: Callable[[Array], Array], channel
     dt = volume.density.dtype
     rays = setup_rays(volume, camera, h, occupancy, chunk)
     tau, samples = _march_all(volume, rays, h, chunk)
-    acc = _shade_packed(rays, h, samples, fn, channels, field_chunk, dt) / _FOUR_PI
+    acc = _shade_packed(rays, h, samples, fn, channels, field_chunk, dt) / FOUR_PI
     H, W = camera.height, camera.width
     return TransferImages(acc.reshape(H, W, channels), jnp.asarray(np.exp(-tau).reshape(H, W)),
                           rays.d[: rays.n_pix].reshape(H, W, 3), volume.albedo_rgb,

@@ -29,6 +29,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from shfit._internal.optx import result_name
 from shfit.core.volume import Volume
 from shfit.fields.base import Exact
 from shfit.fields.poly import fit_polynomial_in_box, num_terms, poly_basis
@@ -74,22 +75,6 @@ REFINE_RIDGE = 1e-6
 #: Fraction of the extent kept between the initial points and the bbox faces before
 #: the logit reparametrisation (a point on a face would have an infinite logit).
 _FACE_MARGIN = 1e-4
-
-
-#: The `optimistix.RESULTS` members a solve can end with, by their public names.
-_RESULT_NAMES = ("successful", "max_steps_reached", "nonlinear_max_steps_reached",
-                 "nonlinear_divergence", "singular", "breakdown", "stagnation", "conlim",
-                 "nonfinite_input", "nonfinite")
-
-
-def _result_name(result) -> str:
-    """The name of an ``optx.RESULTS`` member (compared with ``==``), else its public
-    message (``optx.RESULTS[result]``)."""
-    for name in _RESULT_NAMES:
-        item = getattr(optx.RESULTS, name, None)
-        if item is not None and bool(result == item):
-            return name
-    return str(optx.RESULTS[result])
 
 
 def _to_unit(points, lo, hi):
@@ -476,7 +461,7 @@ def refine_samples(volume: Volume, points: Float[Array, "n 3"],
         error_after=e0 if reverted else e1,
         reverted=reverted,
         method=method,
-        result=_result_name(sol.result),
+        result=result_name(sol.result),
         num_steps=int(sol.stats["num_steps"]),
         wall_s=wall,
         solver_error=e1,

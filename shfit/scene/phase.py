@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from shfit._internal.constants import FOUR_PI
 from shfit.core.sh import gauss_product_rule, sh_basis
 from shfit.core.volume import is_concrete
 
@@ -66,8 +67,6 @@ __all__ = [
     "effective_light",
     "band_of",
 ]
-
-_FOUR_PI = 4.0 * math.pi
 
 
 def check_g(g, who: str = "phase_g") -> float:
@@ -109,7 +108,7 @@ def hg(cos_theta: Float[Array, "..."], g) -> Float[Array, "..."]:
         check_g(g, "hg(g)")
     g = jnp.asarray(g, mu.dtype)
     denom = 1.0 + g * g - 2.0 * g * mu
-    return (1.0 - g * g) / (_FOUR_PI * denom * jnp.sqrt(denom))
+    return (1.0 - g * g) / (FOUR_PI * denom * jnp.sqrt(denom))
 
 
 def hg_zonal(g, bands: int) -> np.ndarray:
@@ -118,7 +117,7 @@ def hg_zonal(g, bands: int) -> np.ndarray:
     g = check_g(g, "hg_zonal(g)")
     bands = _check_bands(bands, "hg_zonal(bands)")
     l = np.arange(bands)
-    return g ** l * np.sqrt((2 * l + 1) / _FOUR_PI)
+    return g ** l * np.sqrt((2 * l + 1) / FOUR_PI)
 
 
 def band_of(K: int) -> np.ndarray:

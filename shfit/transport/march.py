@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from shfit._internal.checks import check_chunk as check_chunk  # re-exported
 from shfit.core.volume import Volume, is_concrete, ray_box, sample_density, trilinear
 
 __all__ = [
@@ -175,17 +176,6 @@ class Rays(eqx.Module):
     t_end: Array
     n_pix: int = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
-
-
-def check_chunk(name, chunk, n=None):
-    """Validate a chunk size; with ``n`` (the work size), clamp it to the next power of
-    two >= ``n`` (at least 64), so small renders do not pad to a large chunk."""
-    if not isinstance(chunk, int | np.integer) or chunk < 1:
-        raise ValueError(f"{name}={chunk!r}: expected a positive integer")
-    chunk = int(chunk)
-    if n is not None:
-        chunk = min(chunk, max(64, 1 << max(0, int(n) - 1).bit_length()))
-    return chunk
 
 
 def setup_rays(volume: Volume, camera, h: float, occupancy: Occupancy | None,

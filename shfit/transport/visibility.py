@@ -42,12 +42,12 @@ a traced volume (differentiating there needs a static ``max_steps``).
 
 **Differentiation.** The fast march is wrapped in a ``jax.custom_jvp`` whose tangent
 is the JVP of a plain fixed-trip ``fori_loop`` march of the same scheme over the
-whole box (the padded array is built from ``volume.density`` inside the traced
-function), so forward and reverse mode work in the points and in the density. Where
-the fast march terminated, ``tau = inf`` and ``dV = -V dtau = 0``: the derivative of
-the terminated primal (the true one is ``-V dtau`` with ``V < exp(-cutoff)``).
-Reverse mode stores the fixed march's residuals: keep the point count modest when
-you take gradients.
+whole box (`plain_transmittance`, trip count `num_steps`; the padded array is built
+from ``volume.density`` inside the traced function), so forward and reverse mode work
+in the points and in the density. Where the fast march terminated, ``tau = inf`` and
+``dV = -V dtau = 0``: the derivative of the terminated primal (the true one is
+``-V dtau`` with ``V < exp(-cutoff)``). Reverse mode stores the fixed march's
+residuals: keep the point count modest when you take gradients.
 
 **Defaults** (measured by `experiments/bench_visibility.py`, ``convergence``:
 ``sphere_cloud`` 64^3, 4 bands, 128 points uniform in the box, relative RMS of ``t``).
@@ -78,6 +78,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from shfit._internal.checks import check_int
+from shfit._internal.chunks import chunked_map
 from shfit.core.sh import sh_basis, sphere_rule
 from shfit.core.volume import (  # the step rule and the march's lookup kernel are the volume's
     DEFAULT_STEP_VOXELS,
@@ -93,6 +94,8 @@ from shfit.core.volume import (  # the step rule and the march's lookup kernel a
 __all__ = [
     "transfer_at",
     "transmittance",
+    "plain_transmittance",
+    "num_steps",
     "default_step",
     "count_lookups",
     "march_lookups",
@@ -146,7 +149,10 @@ def _extent(volume) -> np.ndarray:
     return np.asarray(volume.bbox_max, np.float64) - np.asarray(volume.bbox_min, np.float64)
 
 
-def _num_steps(volume: Volume, step: float) -> int:
+def num_steps(volume: Volume, step: float) -> int:
+    """The plain march's trip count over ``volume``'s box, ``ceil(box diagonal / step)``
+    (at least 1): the least ``max_steps`` `transmittance` and `transfer_at` accept, the
+    one to pass when differentiating them inside ``jax.jit``. Needs a concrete box."""
     diag = float(np.linalg.norm(_extent(volume)))
     return max(1, int(math.ceil(diag / step)))
 
@@ -172,7 +178,7 @@ def _resolve_steps(volume, step, max_steps, who):
     if max_steps is not None:
         max_steps = check_int(max_steps, "max_steps", who)
     if _concrete_box(volume) and is_concrete(step):
-        need = _num_steps(volume, step)
+        need = num_steps(volume, step)
         if max_steps is not None and max_steps < need:
             raise ValueError(f"{who}(max_steps={max_steps}): the box diagonal needs at least"
                              f" {need} steps of {step:.4g}")
@@ -206,21 +212,10 @@ def _optical_depth(volume: Volume, origins, dirs, step, n_steps):
     return volume.sigma_scale * tau
 
 
-def _chunked(fn, points, chunk):
-    """Apply ``fn`` to ``points`` ``(n, 3)`` in padded chunks; concatenate results
-    (``fn`` returns a PyTree of arrays with a leading chunk axis)."""
-    n = points.shape[0]
-    n_chunks = max(1, -(-n // chunk))
-    pad = n_chunks * chunk - n
-    padded = jnp.concatenate([points, jnp.broadcast_to(points[:1], (pad, 3))], 0) if pad else points
-    out = jax.lax.map(fn, padded.reshape(n_chunks, chunk, 3))
-    return jax.tree.map(lambda o: o.reshape((n_chunks * chunk,) + o.shape[2:])[:n], out)
-
-
 def _tau_plain(volume, points, dirs, step, n_steps, chunk):
     def fn(p):
         return _optical_depth(volume, p[:, None, :], dirs[None, :, :], step, n_steps)
-    return _chunked(fn, points, chunk)
+    return chunked_map(fn, points, chunk)
 
 
 # --------------------------------------------------------------------------------------
@@ -418,7 +413,7 @@ def _tau_fast_impl(volume, points, dirs, step, chunk, block, cut, skip_empty,
         return tau.reshape(D, chunk).T
 
     order = _morton_order(volume, points)
-    out = _chunked(fn, points[order], chunk)
+    out = chunked_map(fn, points[order], chunk)
     if steps_out:
         tau, n = out
         return (jnp.zeros_like(tau).at[order].set(tau, unique_indices=True),
@@ -540,6 +535,31 @@ def transmittance(volume: Volume, points: Float[Array, "n 3"], dirs: Float[Array
     kw = _check_march(volume, points.dtype, step, tau_cutoff, skip_empty, max_steps, chunk, block,
                       "transmittance")
     return _transmittance_jit(volume, points, dirs, **kw)
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "chunk"))
+def _plain_jit(volume, points, dirs, step, n_steps, chunk):
+    return jnp.exp(-_tau_plain(volume, points, dirs, step, n_steps, chunk))
+
+
+def plain_transmittance(volume: Volume, points: Float[Array, "n 3"],
+                        dirs: Float[Array, "D 3"], *, step: float | None = None,
+                        max_steps: int | None = None, chunk: int = DEFAULT_CHUNK
+                        ) -> Float[Array, "n D"]:
+    """`transmittance` by the plain march, the scheme's definition: every ray marched
+    over the whole box with a fixed trip count (``max_steps``, default `num_steps`), no
+    empty-space skipping and no early termination. The reference the fast march is
+    checked against, and the march its derivatives are taken of. ``(n, D)`` in the
+    dtype of ``points``; ``chunk``: points per chunk (static)."""
+    who = "plain_transmittance"
+    points = _check_points(points, volume, who)
+    dirs = _check_dirs(dirs, points.dtype)
+    step = default_step(volume, step, who=who)
+    n_steps = _resolve_steps(volume, step, max_steps, who)
+    if n_steps is None:
+        raise ValueError(f"{who}: a traced volume or step needs max_steps=... (static: at"
+                         " least ceil(box diagonal / step))")
+    return _plain_jit(volume, points, dirs, step, n_steps, check_int(chunk, "chunk", who))
 
 
 def transfer_at(volume: Volume, points: Float[Array, "n 3"], bands: int, *,

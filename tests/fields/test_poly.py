@@ -419,7 +419,7 @@ def test_local_borrows_until_well_conditioned(monkeypatch):
     enough samples but one-sided ones, their Grams above `COND_LIMIT_F32`. Without the
     condition-driven rounds a cell is regularised (the warning); with them it borrows
     more samples, every Gram is below the limit and the fit reproduces better."""
-    import shfit.fields.poly as F
+    import shfit.fields.poly.local_fit as F  # fit_local reads BORROW_ROUNDS there
 
     p = np.clip(np.random.default_rng(0).normal(0, 0.35, (600, 3)), -1, 1).astype(np.float32)
     v = H.polynomial_values(p.astype(np.float64), 2).astype(np.float32)

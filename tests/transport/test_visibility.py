@@ -130,7 +130,7 @@ def test_step_convergence_second_order(x64):
     dirs = jnp.asarray(_random_dirs(rng, 12))
     h0 = 0.37 * float(vol.voxel_size[0])  # incommensurate with the voxels
 
-    n_max = vis._num_steps(vol, h0 / 64)  # one static trip count: one compile
+    n_max = vis.num_steps(vol, h0 / 64)  # one static trip count: one compile
 
     def tau(h):
         return -np.log(np.asarray(vis.transmittance(vol, pts, dirs, step=h,
@@ -212,7 +212,8 @@ def _cloud_case():
 
 def _plain_V(vol, pts, dirs):
     h = vis.default_step(vol)
-    return jnp.exp(-vis._tau_plain(vol, pts, dirs, h, vis._num_steps(vol, h), 16))
+    return vis.plain_transmittance(vol, pts, dirs, step=h, max_steps=vis.num_steps(vol, h),
+                                   chunk=16)
 
 
 def test_chunk_size_independence_and_plain_march():
@@ -273,7 +274,7 @@ def test_inside_jit_with_traced_volume():
     eager = vis.transfer_at(vol, pts, 2, directions=32)
     traced = jax.jit(lambda v, p: vis.transfer_at(v, p, 2, directions=32))(vol, pts)
     np.testing.assert_allclose(traced, eager, atol=F32_SUM_TOL)
-    n = vis._num_steps(vol, vis.default_step(vol))
+    n = vis.num_steps(vol, vis.default_step(vol))
 
     def loss(p, d, **kw):  # as in the opaque test: the eager gradient is shared
         return vis.transfer_at(vol.replace(density=d), p, 2, directions=32, **kw).sum()

@@ -1,0 +1,34 @@
+"""What the polynomial fields share: the one jitted ``eval`` entry, folding stored
+coefficients with a light, band counts and byte counts."""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from shfit.fields.base import read
+
+
+@eqx.filter_jit
+def _eval_jit(field, points):
+    """Every fitted field's ``eval``: one compile per field structure and shape."""
+    return field._eval(points)
+
+
+def _bands_of(value_shape):
+    K = value_shape[0]
+    return int(round(math.sqrt(K)))
+
+
+def _fold(a, light):
+    """``a (..., K) @ light (K, 3)``: stored values folded with a light (`fold_light`),
+    in the compute dtype (`shfit.fields.base.read`)."""
+    a = read(a)
+    return jnp.einsum("...k,kc->...c", a, jnp.asarray(light).astype(a.dtype))
+
+
+def _nbytes(*arrays):
+    return int(sum(a.size * a.dtype.itemsize for a in arrays))
+
