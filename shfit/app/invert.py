@@ -1,5 +1,5 @@
 """``shfit invert CONFIG``: recover the light or the density of a configured scene from
-target images (`shfit.inverse.light`), with its outputs and checkpoints.
+target images (`shfit.inverse.light`, `shfit.inverse.density`), with its outputs and checkpoints.
 
 The config's ``[inverse]`` section (`shfit.app.config`) names the ``target`` EXR images
 (relative to the config's folder) and ``what`` to recover; the rest of the config is
@@ -18,9 +18,9 @@ Outputs in ``DIR``:
   when the sky is band-limited; ``"coverage"`` weighs each pixel by ``(1 - T_far)^2``,
   so a real sky, whose full-frequency radiance a few SH bands cannot fit, counts
   little: it generalises better to other views (experiments/bench_inverse.py, a
-  held-out view relit, FLIP 0.029 / 0.021 at 3 / 4 bands against 0.061 / 0.033 with
-  ``"all"``), at the price of a worse fit of the sky in the target's own view. With a
-  direct sun (``[light] sun_mode = "direct"``) its strength is fitted too
+  held-out view relit: ``light.rows`` of experiments/results/bench_inverse.json), at the
+  price of a worse fit of the sky in the target's own view. With a direct sun
+  (``[light] sun_mode = "direct"``) its strength is fitted too
   (``sun_strength``, RGB), at ``[light] sun_dir``, or with ``[inverse] fit_sun_dir =
   true`` at the direction recovered from the image (`shfit.inverse.light.fit_light`,
   ``sun_init = "scan"`` or ``"config"`` for the guess); ``light_sh.json`` then also
@@ -58,7 +58,7 @@ from shfit.app.run import build_camera, build_light, build_scene, build_sun
 from shfit.core.metrics import image_metrics
 from shfit.core.volume import Volume
 from shfit.fields.base import Exact
-from shfit.inverse.light import (
+from shfit.inverse import (
     DEFAULT_TRANSFER_RESOLUTION,
     DensityState,
     fit_density,

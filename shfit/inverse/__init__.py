@@ -1,29 +1,30 @@
-"""Light and density recovered from images.
+"""Light and density recovered from images: `shfit.inverse.light` (the SH light and a direct
+sun from one image), `shfit.inverse.density` (a density grid from several views).
 
 The layer's public surface is `__all__`; docs/design.md has the module map.
 """
 
-from .light import ADAM_BETAS as ADAM_BETAS
-from .light import ADAM_EPS as ADAM_EPS
-from .light import DEFAULT_TRANSFER_DIRECTIONS as DEFAULT_TRANSFER_DIRECTIONS
-from .light import DEFAULT_TRANSFER_RESOLUTION as DEFAULT_TRANSFER_RESOLUTION
-from .light import MIN_LEVEL_RESOLUTION as MIN_LEVEL_RESOLUTION
+from .density import ADAM_BETAS as ADAM_BETAS
+from .density import ADAM_EPS as ADAM_EPS
+from .density import DEFAULT_TRANSFER_DIRECTIONS as DEFAULT_TRANSFER_DIRECTIONS
+from .density import DEFAULT_TRANSFER_RESOLUTION as DEFAULT_TRANSFER_RESOLUTION
+from .density import MIN_LEVEL_RESOLUTION as MIN_LEVEL_RESOLUTION
+from .density import TRANSFER_MODES as TRANSFER_MODES
+from .density import DensityFit as DensityFit
+from .density import DensityState as DensityState
+from .density import default_schedule as default_schedule
+from .density import fit_density as fit_density
+from .density import image_loss as image_loss
+from .density import transfer_grid as transfer_grid
+from .density import volume_mass as volume_mass
 from .light import RIDGE_ULPS as RIDGE_ULPS
 from .light import SUN_MAX_STEPS as SUN_MAX_STEPS
 from .light import SUN_SCAN_DIRECTIONS as SUN_SCAN_DIRECTIONS
 from .light import SUN_TOL as SUN_TOL
-from .light import TRANSFER_MODES as TRANSFER_MODES
-from .light import DensityFit as DensityFit
-from .light import DensityState as DensityState
 from .light import LightFit as LightFit
 from .light import SunDirFit as SunDirFit
-from .light import default_schedule as default_schedule
-from .light import fit_density as fit_density
 from .light import fit_light as fit_light
-from .light import image_loss as image_loss
 from .light import sun_channel_image as sun_channel_image
-from .light import transfer_grid as transfer_grid
-from .light import volume_mass as volume_mass
 from .light import with_sun_channel as with_sun_channel
 
 __all__ = [

@@ -1,5 +1,5 @@
-"""Files: atomic writes, the OpenVDB reader, Mitsuba `.vol`, EXR/PNG, `load_volume`/`save_volume`,
-`shfit info`.
+"""Files: atomic writes, the OpenVDB reader, Mitsuba `.vol`, `.npz`, EXR/PNG,
+`load_volume`/`save_volume`, `shfit info`.
 
 The layer's public surface is `__all__`; docs/design.md has the module map.
 """
@@ -8,10 +8,12 @@ from .files import ShfitIOError as ShfitIOError
 from .files import atomic_path as atomic_path
 from .files import atomic_write as atomic_write
 from .images import read_exr as read_exr
+from .images import srgb_oetf as srgb_oetf
 from .images import write_exr as write_exr
 from .images import write_png as write_png
 from .info import format_info as format_info
 from .info import volume_info as volume_info
+from .npz import read_npz as read_npz
 from .vdb import VDBGrid as VDBGrid
 from .vdb import list_vdb_grids as list_vdb_grids
 from .vdb import read_vdb as read_vdb
@@ -27,8 +29,10 @@ __all__ = [
     "read_exr",
     "write_exr",
     "write_png",
+    "srgb_oetf",
     "volume_info",
     "format_info",
+    "read_npz",
     "VDBGrid",
     "list_vdb_grids",
     "read_vdb",

@@ -1,5 +1,5 @@
 """Images: float32 RGB OpenEXR (`write_exr` / `read_exr`) and 8-bit sRGB PNG previews
-(`write_png`, with the tone map documented there).
+(`write_png`, with the tone map documented there; the sRGB curve `srgb_oetf`).
 
 `write_exr` / `read_exr` store float32 RGB through the ``OpenEXR`` package; `write_png`
 encodes through Pillow. Every writer is atomic (`shfit.io.volumes.atomic_path`).
@@ -14,7 +14,7 @@ import numpy as np
 
 from shfit.io.files import ShfitIOError, atomic_path
 
-__all__ = ["read_exr", "write_exr", "write_png"]
+__all__ = ["read_exr", "write_exr", "write_png", "srgb_oetf"]
 
 
 def _as_rgb(rgb, path: Path, fn: str) -> np.ndarray:
@@ -77,15 +77,21 @@ def read_exr(path: str | os.PathLike) -> np.ndarray:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
-def _srgb_oetf(x: np.ndarray) -> np.ndarray:
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+def srgb_oetf(x) -> np.ndarray:
+    """The sRGB transfer function of linear values in [0, 1] (float64): ``12.92 x`` up to
+    ``0.0031308``, else ``1.055 x**(1/2.4) - 0.055``. The one copy in Python: `write_png`
+    and the relighting page's `shfit.app.viewer.tonemap` use it (the page's shader has
+    its own)."""
+    x = np.asarray(x, np.float64)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0.0031308),
+                                                                   1 / 2.4) - 0.055)
 
 
 def write_png(path: str | os.PathLike, rgb, *, exposure: float = 0.0) -> None:
     """Write an 8-bit sRGB PNG preview of a linear HDR ``(H, W, 3)`` image.
 
-    Tone map: ``v = clip(rgb * 2**exposure, 0, 1)``, then the sRGB OETF
-    (``12.92 v`` below ``0.0031308``, else ``1.055 v**(1/2.4) - 0.055``), then
+    Tone map: ``v = clip(rgb * 2**exposure, 0, 1)``, then the sRGB OETF (`srgb_oetf`:
+    ``12.92 v`` up to ``0.0031308``, else ``1.055 v**(1/2.4) - 0.055``), then
     ``round(255 * v)``. Non-finite input is refused (a preview must not hide NaNs).
     The write is atomic; Pillow (a matplotlib dependency) encodes the file.
     """
@@ -96,7 +102,7 @@ def write_png(path: str | os.PathLike, rgb, *, exposure: float = 0.0) -> None:
     bad = ~np.isfinite(a)
     if bad.any():
         raise ShfitIOError(f"{path}: write_png got {int(bad.sum())} NaN/Inf values")
-    v = _srgb_oetf(np.clip(a * 2.0 ** float(exposure), 0.0, 1.0))
+    v = srgb_oetf(np.clip(a * 2.0 ** float(exposure), 0.0, 1.0))
     u8 = np.ascontiguousarray(np.round(255.0 * v).astype(np.uint8))
     with atomic_path(path) as tmp:
         Image.fromarray(u8, mode="RGB").save(tmp, format="PNG")

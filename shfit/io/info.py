@@ -1,10 +1,10 @@
 """What a volume file holds, for ``shfit info FILE`` (docs/design.md, command line).
 
 `volume_info` reads an OpenVDB (``.vdb``), Mitsuba ``.vol``, ``.npy`` or ``.npz`` file
-with the same readers as `shfit.io.volumes.load_volume` and reports, per grid: its name and
-type, shape, world box and voxel size (as `load_volume` would give them, in the file's
-own axes), the value range and the fraction of non-zero voxels. `format_info` prints
-that as a few lines of text.
+with the same readers as `shfit.io.volumes.load_volume` (``.npz``: `shfit.io.npz.read_npz`)
+and reports, per grid: its name and type, shape, world box and voxel size (as
+`load_volume` would give them, in the file's own axes), the value range and the fraction
+of non-zero voxels. `format_info` prints that as a few lines of text.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from shfit.io.files import ShfitIOError
+from shfit.io.npz import _read_density_npz
 
 __all__ = ["volume_info", "format_info"]
 
@@ -110,19 +111,8 @@ def volume_info(path: str | os.PathLike) -> dict:
 
 
 def _npz(path: Path) -> list[dict]:
-    import zipfile
-    import zlib
-
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zlib.error, zipfile.BadZipFile) as e:
-        raise ShfitIOError(f"{path}: not a readable .npz file ({e})") from e
-    if "density" not in arrays:
-        raise ShfitIOError(f"{path}: .npz has no 'density' array (keys: {sorted(arrays)})")
+    arrays = _read_density_npz(path)
     d = arrays["density"]
-    if d.ndim != 3:
-        raise ShfitIOError(f"{path}: 'density' must be 3-d (nx, ny, nz); got shape {d.shape}")
     extra = {k: np.asarray(arrays[k]).tolist() for k in ("sigma_scale", "albedo")
              if k in arrays}
     others = sorted(set(arrays) - {"density", "bbox_min", "bbox_max", "sigma_scale",

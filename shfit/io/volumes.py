@@ -22,19 +22,20 @@ formats load with ``sigma_scale=1`` and ``albedo=1``.
 This module is also the public home of the file error type `ShfitIOError` and of the
 atomic writers `atomic_path` / `atomic_write` (defined in `shfit.io.files`, below the format
 modules, so that `shfit.io.vol`, `shfit.io.vdb` and `shfit.io.images` can use them while this
-module imports those). Images are in `shfit.io.images`.
+module imports those). Images are in `shfit.io.images`; ``.npz`` archives are read by
+`shfit.io.npz.read_npz` (as `shfit.io.info` reads them).
 """
 
 from __future__ import annotations
 
 import os
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 from shfit.core.volume import Volume
 from shfit.io.files import ShfitIOError, atomic_path, atomic_write
+from shfit.io.npz import _read_density_npz
 from shfit.io.vdb import read_vdb
 from shfit.io.vol import read_vol, write_vol
 
@@ -144,16 +145,8 @@ def _read_npy(path: Path) -> dict:
 
 
 def _read_npz(path: Path) -> dict:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zlib.error) as e:
-        raise ShfitIOError(f"{path}: not a readable .npz file ({e})") from e
-    if "density" not in arrays:
-        raise ShfitIOError(f"{path}: .npz has no 'density' array (keys: {sorted(arrays)})")
+    arrays = _read_density_npz(path)
     d = arrays["density"]
-    if d.ndim != 3:
-        raise ShfitIOError(f"{path}: 'density' must be 3-d (nx, ny, nz); got shape {d.shape}")
     out = dict(
         density=d,
         bbox_min=arrays.get("bbox_min", np.zeros(3)),

@@ -1,4 +1,4 @@
-"""Inverse rendering (`shfit.inverse.light`).
+"""Inverse rendering (`shfit.inverse`: `shfit.inverse.light`, `shfit.inverse.density`).
 
 Invariants:
 
@@ -37,7 +37,7 @@ import pytest
 
 from shfit.core.volume import Volume
 from shfit.fields.base import Exact
-from shfit.inverse.light import (
+from shfit.inverse import (
     SUN_SCAN_DIRECTIONS,
     fit_density,
     fit_light,

@@ -68,3 +68,22 @@ def test_bad_files(tmp_path, name, content, words):
         p.write_bytes(content)
     with pytest.raises(ShfitIOError, match=f"{name}.*{words}" if words != "vdb" else name):
         volume_info(p)
+
+
+def test_info_and_load_volume_read_npz_alike(tmp_path):
+    """`volume_info` and `load_volume` read ``.npz`` through one reader: the same error
+    for a truncated archive, the same arrays for a good one."""
+    from shfit.io.volumes import load_volume
+
+    good = tmp_path / "v.npz"
+    np.savez(good, density=_density(), bbox_max=[2.0, 2.5, 3.0])
+    (g,) = volume_info(good)["grids"]
+    assert g["bbox_max"] == np.asarray(load_volume(good).bbox_max).tolist()
+    bad = tmp_path / "cut.npz"
+    bad.write_bytes(good.read_bytes()[:-40])
+    errors = []
+    for read in (volume_info, load_volume):
+        with pytest.raises(ShfitIOError, match="cut.npz: not a readable .npz") as e:
+            read(bad)
+        errors.append(str(e.value))
+    assert errors[0] == errors[1]

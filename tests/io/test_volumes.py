@@ -124,3 +124,34 @@ def test_load_volume_errors(tmp_path, name, make, match):
 def test_save_volume_refuses_unknown_format(tmp_path):
     with pytest.raises(ShfitIOError, match="cannot save a volume as '.vdb'"):
         save_volume(tmp_path / "x.vdb", H.random_volume(np.random.default_rng(0)))
+
+
+def _corrupt_npz(path: Path, how: str) -> None:
+    """A density ``.npz`` broken in one of the ways a file gets broken on disk."""
+    d = np.random.default_rng(0).random((6, 6, 6))
+    if how == "npy_bytes":  # an .npy saved under an .npz name
+        np.save(path.with_suffix(".npy"), d)
+        path.write_bytes(path.with_suffix(".npy").read_bytes())
+        return
+    (np.savez_compressed if how == "bad_stream" else np.savez)(path, density=d)
+    data = path.read_bytes()
+    if how == "truncated":
+        data = data[: len(data) // 2]
+    elif how == "bad_crc":  # one byte of the stored array flipped
+        data = data[:200] + bytes([data[200] ^ 0xFF]) + data[201:]
+    elif how == "bad_stream":  # the compressed stream garbled
+        data = data[:120] + bytes(b ^ 0x55 for b in data[120:180]) + data[180:]
+    elif how == "empty":
+        data = b""
+    path.write_bytes(data)
+
+
+@pytest.mark.parametrize("how", ["truncated", "bad_crc", "bad_stream", "empty", "npy_bytes"])
+def test_load_volume_corrupt_npz_names_the_file(tmp_path, how):
+    """Every corrupt ``.npz`` is a `ShfitIOError` naming the file (the CLI's exit 2), never
+    another exception (an "internal error")."""
+    path = tmp_path / f"{how}.npz"
+    _corrupt_npz(path, how)
+    with pytest.raises(ShfitIOError, match="not a readable .npz file") as e:
+        load_volume(path)
+    assert str(path) in str(e.value)
