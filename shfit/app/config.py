@@ -59,7 +59,8 @@ Sections and keys (defaults in brackets):
     ``"image"``: the in-scattered image error at the run's camera and light;
     ``refine_steps`` [20]: solver step limit.
 ``[fit]``
-    ``model`` ["global"]: one of ``global``, ``mls``, ``local``, or a list of them;
+    ``model`` ["global"]: one of `FIT_MODELS` (the table `shfit.app.models.MODELS`), or a
+    list of them;
     ``degree`` [3]: total degree of the global polynomial; ``basis`` ["legendre"] or
     ``"monomial"``; ``ridge`` [0.0] (relative Tikhonov weight, scaled to
     ``trace(A)/m``; 0 for the models' own defaults); ``local_degree`` [2] and ``cells``
@@ -133,6 +134,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from shfit.app.models import MODELS
+
 __all__ = [
     "ConfigError",
     "Config",
@@ -148,8 +151,9 @@ __all__ = [
 ]
 
 
-#: The fitted models (``[fit] model`` values); each is also the method name of its render.
-FIT_MODELS = ("global", "mls", "local", "tucker", "tucker_samples", "octree")
+#: The fitted models (``[fit] model`` values, the names of `shfit.app.models.MODELS`);
+#: each is also the method name of its render.
+FIT_MODELS = tuple(MODELS)
 
 
 class ConfigError(ValueError):

@@ -26,6 +26,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from shfit.app.cache import format_bytes
 from shfit.app.config import FIT_MODELS as FITTED
+from shfit.app.models import MODELS
 from shfit.io.volumes import atomic_write
 
 __all__ = ["ablation_plots", "gallery", "pareto_front", "GALLERY_TARGET_PX", "DEGREE_KEYS"]
@@ -33,13 +34,14 @@ __all__ = ["ablation_plots", "gallery", "pareto_front", "GALLERY_TARGET_PX", "DE
 #: The gallery repeats each pixel ``GALLERY_TARGET_PX // max(H, W)`` times (at least
 #: once): images up to this many pixels a side, by an integer factor only.
 GALLERY_TARGET_PX = 256
-#: Each fitted model's own degree key (docs/design.md, config keys).
-DEGREE_KEYS = {"global": "fit.degree", "local": "fit.local_degree", "mls": "fit.mls_degree"}
+#: Each fitted model's own degree key (`shfit.app.models.FitModel.degree_key`; a model
+#: without one, Tucker, is not listed).
+DEGREE_KEYS = {name: m.degree_key for name, m in MODELS.items() if m.degree_key is not None}
 #: Mantissas of labelled log-axis ticks, coarsest first (`_log_ticks` takes the first
 #: that labels at least three ticks in view).
 _LOG_SUBS = ((1.0,), (1.0, 2.0, 5.0), (1.0, 2.0, 3.0, 5.0, 7.0),
              (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0))
-_MARKERS = {"global": "o", "local": "s", "mls": "^"}
+_MARKERS = {name: m.marker for name, m in MODELS.items()}
 _GALLERY_PAD = 10
 _GALLERY_TEXT_W = 250
 _GALLERY_FONT_PX = 13

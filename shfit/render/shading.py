@@ -12,8 +12,9 @@ linear in its values folds ``(K, 3)`` into them, so a step reads 3 channels, not
   coefficients, so a step costs a Clenshaw sum of ``D`` terms.
 - `EvalShader`: any other traceable field, ``field.eval(x)`` (then ``@ light``).
 
-`make_shader` picks one; `traceable` and `two_pass_by_default` say whether a field
-runs inside the fused march at all; `field_evaluator` is the two-pass path's
+`make_shader` picks one by the field's type (a registry, `register_shader`: a new field
+type is one registration beside its shader); `traceable` and `two_pass_by_default` say
+whether a field runs inside the fused march at all; `field_evaluator` is the two-pass path's
 ``points -> values``.
 
 `LitShader` (built by `make_lit_shader`) wraps one of them for a Henyey-Greenstein
@@ -30,6 +31,7 @@ product ``t · 4π l'(d)`` and one scalar lookup ``T(x → sun)``. The march div
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import equinox as eqx
@@ -53,6 +55,7 @@ __all__ = [
     "LineShader",
     "poly_eval",
     "make_shader",
+    "register_shader",
     "LitShader",
     "make_lit_shader",
     "traceable",
@@ -84,6 +87,32 @@ class Shader(eqx.Module):
         raise NotImplementedError
 
 
+#: Shader builders by field type (`register_shader`): ``type -> (build, folds_light)``.
+_SHADERS: dict[type, tuple[Callable[[Any, Any], Shader | None], bool]] = {}
+
+
+def register_shader(field_type: type, build: Callable[[Any, Any], Shader | None], *,
+                    folds_light: bool = False) -> None:
+    """Make `make_shader` build ``build(field, light)`` for a field of ``field_type``
+    (or a subclass without its own registration).
+
+    With ``folds_light``, ``build`` gets the field as given and the light (or None) and
+    returns its shader, or None to fall back to the march form; otherwise it gets the
+    field in its march form (`make_shader`: the light already folded in, ``light``
+    None, where the field folds) and returns its shader."""
+    _SHADERS[field_type] = (build, folds_light)
+
+
+def _registered(field, *, folds_light: bool):
+    """The builder registered for ``field``'s type (nearest along its MRO) if it is of
+    the kind ``folds_light``, else None."""
+    for cls in type(field).__mro__:
+        entry = _SHADERS.get(cls)
+        if entry is not None:
+            return entry[0] if entry[1] == folds_light else None
+    return None
+
+
 class EvalShader(Shader):
     """Any traceable field: ``field.eval(x)``, then ``@ light`` when a light is given
     (``(C, K) @ (K, 3)``)."""
@@ -112,6 +141,21 @@ class GridShader(Shader):
     def __call__(self, ctx, x, t):
         v = self.lookup(ctx, x, t)
         return v if self.factor is None else v @ self.factor.T
+
+
+def _grid_shader(field, light):
+    """A dense or folded grid: `GridShader` of its values."""
+    return GridShader(field.values, field.bbox_min, field.bbox_max)
+
+
+def _tucker_grid_shader(field, light):
+    """A spatially decompressed Tucker grid: `GridShader` of its values and SH factor."""
+    return GridShader(field.values, field.bbox_min, field.bbox_max, field.U_sh)
+
+
+register_shader(DenseGrid, _grid_shader)
+register_shader(FoldedGrid, _grid_shader)
+register_shader(TuckerGrid, _tucker_grid_shader)
 
 
 def poly_eval(u, coeffs, degree, basis):
@@ -173,6 +217,18 @@ class LineShader(Shader):
         return (a[0] + s * b1 - b2).T
 
 
+def _line_shader(field, light):
+    """A global polynomial of plain SH vectors ``(K,)``: `LineShader`, the light folded
+    into its coefficients; None for other value shapes."""
+    if field.value_shape != (field.bands ** 2,):
+        return None
+    g = field if light is None else field.fold_light(light)
+    return LineShader(g.coeffs, g.centre, g.half, g.degree, g.basis)
+
+
+register_shader(GlobalPoly, _line_shader, folds_light=True)
+
+
 def two_pass_by_default(field) -> bool:
     """Fields that trace but cost more in-line than packed. The fused loop evaluates
     every lane of a chunk at every step with any ``w > 0``, not only the samples with
@@ -197,25 +253,36 @@ def traceable(field, dtype) -> bool:
 def make_shader(field, light) -> Shader:
     """The fused march's shader for ``field``; ``light (K, 3)`` or ``None`` (transfer
     images, ``R = K``). The light is folded into the field where the field can
-    (``field.fold_light``), else applied per sample."""
-    if isinstance(field, GlobalPoly) and field.value_shape == (field.bands ** 2,):
-        g = field if light is None else field.fold_light(light)
-        return LineShader(g.coeffs, g.centre, g.half, g.degree, g.basis)
+    (``field.fold_light``), else applied per sample.
+
+    The shader is the one registered for the field's type (`register_shader`, looked up
+    along its MRO): first one that folds the light itself, given the field as it is;
+    else one given the field in its march form (the light folded in, or a compressed
+    field's ``render_grid``); else `EvalShader`."""
+    build = _registered(field, folds_light=True)
+    shader = None if build is None else build(field, light)
+    if shader is not None:
+        return shader
+    field, light = _march_form(field, light)
+    build = _registered(field, folds_light=False)
+    return EvalShader(field, light) if build is None else build(field, light)
+
+
+def _march_form(field, light):
+    """``(field, light)`` as the march reads them: the light folded into the field where
+    it can be (``light`` then None), or without a light a compressed grid's expanded
+    form (`shfit.fields.tucker.TuckerField.render_grid`) where it has one."""
     if light is not None:
         fold = getattr(field, "fold_light", None)
         g = None if fold is None else fold(light)
         if g is not None:
             field, light = g, None
-    else:  # a compressed grid (shfit.fields.tucker.TuckerField) renders from its expanded grid
+    else:
         grid = getattr(field, "render_grid", None)
         g = None if grid is None else grid()
         if g is not None:
             field = g
-    if isinstance(field, DenseGrid | FoldedGrid):
-        return GridShader(field.values, field.bbox_min, field.bbox_max)
-    if isinstance(field, TuckerGrid):
-        return GridShader(field.values, field.bbox_min, field.bbox_max, field.U_sh)
-    return EvalShader(field, light)
+    return field, light
 
 
 class LitShader(Shader):

@@ -357,9 +357,9 @@ def test_warnings_print_above_the_progress_bar(capsys):
     into the middle of the bar's line (tqdm.write)."""
     import warnings
 
-    from shfit.app.run import _Stages
+    from shfit.app.run import Stages
 
-    stages = _Stages(["one", "two"], True)
+    stages = Stages(["one", "two"], True)
     try:
         with stages.stage("one"):
             pass
@@ -375,9 +375,29 @@ def test_warnings_print_above_the_progress_bar(capsys):
     assert warnings.showwarning.__module__ == "warnings"  # restored after the run
 
 
+def test_a_failing_run_clears_the_progress_bar_before_its_error(tmp_path, capsys):
+    """With the progress bar on, a run that fails inside a stage has the bar's line
+    blanked and the cursor back at column 0 before the CLI prints its one-line error
+    (the bar is closed on the way out, `shfit.app.run.Stages`)."""
+    import re
+    import warnings
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[scene]\nkind = "file"\npath = "nothere.vdb"\n')
+    code, _, err = _run_cli(["run", cfg, "--out", tmp_path / "out"], capsys)
+    assert code == 2, err
+    head, sep, tail = err.partition("shfit: error:")
+    assert sep and "nothere.vdb" in tail and "\r" not in tail, err
+    assert re.search(r"scene +\S* *0/\d+ \[", head), err  # guard: the bar was drawn
+    assert head[-1:] in ("\r", "\n"), repr(head[-80:])  # the error starts at column 0
+    last_drawn = head.rstrip("\r\n").replace("\n", "\r").rsplit("\r", 1)[-1]
+    assert last_drawn.strip() == "", repr(last_drawn)  # ... of a blanked line
+    assert warnings.showwarning.__module__ == "warnings"  # restored after the failure
+
+
 def test_file_scene_reports_normalisation_and_resampling(tmp_path):
     from shfit.app.config import config_from_dict
-    from shfit.app.run import _scene_note, build_scene
+    from shfit.app.run import build_scene, scene_note
 
     path = _write_npz(tmp_path / "v.npz")
     cfg = config_from_dict({"scene": {"kind": "file", "path": str(path), "resolution": 8}})
@@ -385,8 +405,8 @@ def test_file_scene_reports_normalisation_and_resampling(tmp_path):
     p = scene.params
     assert p["original_shape"] == [4, 5, 6] and scene.volume.shape[2] == 8
     assert p["original_bbox_min"] == [-1, -1, -1] and p["original_bbox_max"] == [1, 1.5, 2]
-    note = _scene_note(scene)
+    note = scene_note(scene)
     assert "4x5x6 voxels" in note and "normalised" in note and "resampled to 8" in note
     keep = config_from_dict({"scene": {"kind": "file", "path": str(path), "resolution": 0,
                                        "normalize": False}})
-    assert _scene_note(build_scene(keep)) is None
+    assert scene_note(build_scene(keep)) is None

@@ -103,3 +103,27 @@ def test_relative_paths_resolve_against_the_config_folder(tmp_path):
     p.write_text('[scene]\nkind = "file"\npath = "vol.npy"\n')
     cfg = load_config(p)
     assert cfg.resolve_path(cfg.scene.path) == tmp_path / "vol.npy"
+
+
+def test_the_model_table_names_real_config_keys():
+    """`shfit.app.models.MODELS` is what ``[fit] model`` accepts; every key an entry says
+    it reads is a config key, its degree key gives the degree a run records, and the
+    plots tell the models apart (one marker each, the degree keys of the table)."""
+    from shfit.app.config import FIT_MODELS, config_to_dict
+    from shfit.app.models import MODELS, field_degree
+    from shfit.app.plots import DEGREE_KEYS
+
+    assert FIT_MODELS == tuple(MODELS) and len(MODELS) >= 6
+    cfg = config_from_dict({"fit": {"degree": 5, "local_degree": 3, "mls_degree": 2}})
+    doc = config_to_dict(cfg)
+    for name, m in MODELS.items():
+        assert m.name == name
+        for key in m.keys + ((m.degree_key,) if m.degree_key else ()):
+            section, k = key.split(".")
+            assert k in doc[section], (name, key)
+        want = None if m.degree_key is None else doc["fit"][m.degree_key.split(".")[1]]
+        assert field_degree(name, cfg) == want
+        assert DEGREE_KEYS.get(name) == m.degree_key
+    assert field_degree("global", cfg) == 5 and field_degree("octree", cfg) == 3
+    assert len({m.marker for m in MODELS.values()}) == len(MODELS)
+    assert config_from_dict({"fit": {"model": list(MODELS)}}).fit.models == tuple(MODELS)

@@ -102,7 +102,7 @@ def test_disney_cloud_local_model_has_no_negative_pixel():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         field = E.fit_model("local", cfg, samples.points, samples.values, setup.volume)
-        sun_T, _, _ = E._sun_field(setup, field, "local", samples)
+        sun_T, _, _ = E.stage_sun(setup, field, "local", samples)
     img = np.asarray(setup.render(field, sun_T))
     assert img.shape == (48, 48, 3)
     assert np.isfinite(img).all() and img.min() >= 0.0

@@ -1,0 +1,111 @@
+"""One experiment end to end: `run_experiment` runs the stages in order under a
+progress bar (`shfit.app.run.progress.Stages`) and writes the run folder
+(`shfit.app.run`'s module docstring)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shfit.app.cache import Cache, to_json
+from shfit.app.config import Config, config_to_toml
+from shfit.app.run.bounces import stage_multiple_scattering
+from shfit.app.run.output import _check_out_dir, scene_note, stage_write, summary_table
+from shfit.app.run.progress import Stages
+from shfit.app.run.setup import RunSetup
+from shfit.app.run.stages import (
+    stage_dense,
+    stage_exact_sh,
+    stage_fit,
+    stage_reference,
+    stage_samples,
+)
+from shfit.app.viewer import write_run_viewer
+from shfit.io.volumes import atomic_write
+
+__all__ = ["run_experiment"]
+
+#: The baseline methods' stages, in the order they run (``reference`` always runs).
+_BASELINE_STAGES = {"reference": stage_reference, "exact_sh": stage_exact_sh,
+                    "dense": stage_dense}
+
+
+def _methods(cfg: Config) -> tuple[list[str], list[str]]:
+    """The run's baseline methods (reference first) and its fitted models."""
+    methods = [m for m in _BASELINE_STAGES if m == "reference" or m in cfg.render.methods]
+    fitted = list(cfg.fit.models) if "fitted" in cfg.render.methods else []
+    if not cfg.dense.enabled and "dense" in methods:
+        methods.remove("dense")
+    return methods, fitted
+
+
+def _stage_names(cfg: Config, methods, fitted, viewer: bool) -> list[str]:
+    """The progress bar's stages, in the order `run_experiment` runs them."""
+    return (["scene", "probes"] + (["multiple scattering"] if cfg.render.bounces > 1 else [])
+            + methods + [f"fit {m}" for m in fitted] + ["write"]
+            + (["viewer"] if viewer else []))
+
+
+def run_experiment(cfg: Config, out_dir, *, progress: bool = False, echo: bool = False,
+                   cache_dir=None, viewer: bool | None = None) -> dict:
+    """Run one experiment into ``out_dir``; returns the metrics dict (see module doc).
+
+    ``viewer`` (default ``[output] viewer``): also save each method's transfer images
+    and write the relighting page ``images/viewer.html`` (`shfit.app.viewer`). With
+    ``progress``, a bar on stderr, cleared before an error propagates."""
+    viewer = cfg.output.viewer if viewer is None else bool(viewer)
+    out = Path(out_dir)
+    toml_text = config_to_toml(cfg)
+    _check_out_dir(out, toml_text)
+    methods, fitted = _methods(cfg)
+    with Stages(_stage_names(cfg, methods, fitted, viewer), progress) as stages:
+        record, page = _run_stages(cfg, out, toml_text, stages, Cache(cache_dir), methods,
+                                   fitted, viewer, chatty=echo or progress)
+    if echo:
+        print(summary_table(record))
+        print(f"\nwrote {out}/metrics.json, config.toml, images/ in {record['wall_s']:.1f} s")
+        if page is not None:
+            print(f"relight it in a browser: {page}")
+    return json.loads(to_json(record))
+
+
+def _run_stages(cfg: Config, out: Path, toml_text: str, stages: Stages, cache: Cache,
+                methods, fitted, viewer: bool, chatty: bool):
+    """`run_experiment`'s stages, each under ``stages``: ``(metrics record, viewer page
+    or None)``."""
+    kept: dict | None = {} if viewer else None
+    t_start = time.perf_counter()
+    results: dict[str, dict[str, Any]] = {}
+    images: dict[str, np.ndarray] = {}
+    with stages.stage("scene"):
+        setup = RunSetup.from_config(cfg, probes=False)
+    note = scene_note(setup.scene)
+    if note and chatty:
+        stages.note(note)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "config.toml", toml_text)
+    with stages.stage("probes"):
+        setup = setup.with_probes(cache)
+    if cfg.render.bounces > 1:
+        with stages.stage("multiple scattering"):
+            setup = stage_multiple_scattering(setup)
+    for name in methods:
+        with stages.stage(name):
+            results[name], images[name] = _BASELINE_STAGES[name](setup, cache, kept)
+    samples = stage_samples(setup) if fitted else None
+    for model in fitted:
+        with stages.stage(f"fit {model}"):
+            results[model], images[model] = stage_fit(setup, model, samples, kept)
+    with stages.stage("write"):
+        record = stage_write(out, setup, results, images, time.perf_counter() - t_start)
+    page = None
+    if viewer and any(name != "reference" for name in kept):
+        with stages.stage("viewer"):
+            page = write_run_viewer(out, setup, kept)
+    elif viewer and chatty:
+        stages.note("viewer: not written (every SH method was read from the cache)")
+    return record, page
