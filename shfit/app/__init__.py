@@ -25,6 +25,14 @@ from .config import load_config as load_config
 from .config import parse_override as parse_override
 from .config import split_key as split_key
 from .config import sweep_product as sweep_product
+from .jaxcache import ENV as ENV
+from .jaxcache import cache_dir as cache_dir
+from .jaxcache import enable_compilation_cache as enable_compilation_cache
+from .models import MODELS as MODELS
+from .models import FitModel as FitModel
+from .models import field_degree as field_degree
+from .models import fit_model as fit_model
+from .models import fit_weights as fit_weights
 from .plots import DEGREE_KEYS as DEGREE_KEYS
 from .plots import GALLERY_TARGET_PX as GALLERY_TARGET_PX
 from .plots import ablation_plots as ablation_plots
@@ -35,21 +43,23 @@ from .run import ExperimentError as ExperimentError
 from .run import MultipleScattering as MultipleScattering
 from .run import RunSetup as RunSetup
 from .run import Samples as Samples
+from .run import Stages as Stages
 from .run import build_camera as build_camera
 from .run import build_light as build_light
 from .run import build_scene as build_scene
 from .run import build_sun as build_sun
-from .run import fit_model as fit_model
+from .run import dense_resolution as dense_resolution
 from .run import run_experiment as run_experiment
+from .run import scene_note as scene_note
 from .run import stage_dense as stage_dense
 from .run import stage_exact_sh as stage_exact_sh
 from .run import stage_fit as stage_fit
 from .run import stage_multiple_scattering as stage_multiple_scattering
 from .run import stage_reference as stage_reference
 from .run import stage_samples as stage_samples
+from .run import stage_sun as stage_sun
 from .run import stage_write as stage_write
 from .run import summary_table as summary_table
-from .run import timed as timed
 from .viewer import ENV_MAX_HEIGHT as ENV_MAX_HEIGHT
 from .viewer import LIGHT_FILE as LIGHT_FILE
 from .viewer import REFERENCE as REFERENCE
@@ -69,7 +79,6 @@ from .viewer import run_transfer_images as run_transfer_images
 from .viewer import save_light as save_light
 from .viewer import save_run_transfer as save_run_transfer
 from .viewer import save_transfer_images as save_transfer_images
-from .viewer import srgb_oetf as srgb_oetf
 from .viewer import sun_lobe_radiance as sun_lobe_radiance
 from .viewer import sun_sh as sun_sh
 from .viewer import tonemap as tonemap
@@ -100,6 +109,14 @@ __all__ = [
     "sweep_product",
     "split_key",
     "FIT_MODELS",
+    "ENV",
+    "cache_dir",
+    "enable_compilation_cache",
+    "FitModel",
+    "MODELS",
+    "fit_model",
+    "fit_weights",
+    "field_degree",
     "ablation_plots",
     "gallery",
     "pareto_front",
@@ -111,12 +128,14 @@ __all__ = [
     "build_light",
     "build_camera",
     "build_sun",
+    "dense_resolution",
     "MultipleScattering",
     "stage_multiple_scattering",
-    "fit_model",
-    "timed",
+    "stage_sun",
     "run_experiment",
     "summary_table",
+    "scene_note",
+    "Stages",
     "Samples",
     "stage_reference",
     "stage_exact_sh",
@@ -142,7 +161,6 @@ __all__ = [
     "run_methods",
     "best_method",
     "tonemap",
-    "srgb_oetf",
     "rotate_sh_z",
     "vmf_legendre",
     "sun_sh",

@@ -41,6 +41,7 @@ from .octree import SPLIT_GAIN as SPLIT_GAIN
 from .octree import TOPK_FRACTION as TOPK_FRACTION
 from .octree import OctreePoly as OctreePoly
 from .octree import fit_octree as fit_octree
+from .octree import restriction as restriction
 from .poly import BASES as BASES
 from .poly import BORROW_ROUNDS as BORROW_ROUNDS
 from .poly import COND_LIMIT_F32 as COND_LIMIT_F32
@@ -121,6 +122,7 @@ __all__ = [
     "ms_fields",
     "OctreePoly",
     "fit_octree",
+    "restriction",
     "DEFAULT_BASE_CELLS",
     "DEFAULT_MAX_DEPTH",
     "DEFAULT_MAX_CELLS",

@@ -1,5 +1,4 @@
-"""Light and density recovered from images: `shfit.inverse.light` (the SH light and a direct
-sun from one image), `shfit.inverse.density` (a density grid from several views).
+"""Light and density recovered from images.
 
 The layer's public surface is `__all__`; docs/design.md has the module map.
 """
@@ -28,26 +27,26 @@ from .light import sun_channel_image as sun_channel_image
 from .light import with_sun_channel as with_sun_channel
 
 __all__ = [
-    "LightFit",
-    "SunDirFit",
     "DensityFit",
     "DensityState",
-    "fit_light",
-    "sun_channel_image",
-    "with_sun_channel",
     "fit_density",
     "image_loss",
     "transfer_grid",
     "default_schedule",
     "volume_mass",
-    "RIDGE_ULPS",
-    "SUN_SCAN_DIRECTIONS",
-    "SUN_MAX_STEPS",
-    "SUN_TOL",
     "MIN_LEVEL_RESOLUTION",
     "TRANSFER_MODES",
     "DEFAULT_TRANSFER_RESOLUTION",
     "DEFAULT_TRANSFER_DIRECTIONS",
     "ADAM_BETAS",
     "ADAM_EPS",
+    "LightFit",
+    "SunDirFit",
+    "fit_light",
+    "sun_channel_image",
+    "with_sun_channel",
+    "RIDGE_ULPS",
+    "SUN_SCAN_DIRECTIONS",
+    "SUN_MAX_STEPS",
+    "SUN_TOL",
 ]

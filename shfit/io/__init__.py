@@ -1,5 +1,5 @@
-"""Files: atomic writes, the OpenVDB reader, Mitsuba `.vol`, `.npz`, EXR/PNG,
-`load_volume`/`save_volume`, `shfit info`.
+"""Files: atomic writes, the OpenVDB reader, Mitsuba `.vol`, EXR/PNG, `load_volume`/`save_volume`,
+`shfit info`.
 
 The layer's public surface is `__all__`; docs/design.md has the module map.
 """

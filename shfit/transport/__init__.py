@@ -10,7 +10,6 @@ from .march import T_CUTOFF as T_CUTOFF
 from .march import Occupancy as Occupancy
 from .march import Rays as Rays
 from .march import build_occupancy as build_occupancy
-from .march import check_chunk as check_chunk
 from .march import full_occupancy as full_occupancy
 from .march import march_dense as march_dense
 from .march import march_record as march_record
@@ -36,10 +35,13 @@ from .sweep import grid_points as grid_points
 from .sweep import sweep_lookups as sweep_lookups
 from .sweep import transmittance_grid_sweep as transmittance_grid_sweep
 from .visibility import DEFAULT_DIRECTIONS as DEFAULT_DIRECTIONS
+from .visibility import DEFAULT_STEP_VOXELS as DEFAULT_STEP_VOXELS
 from .visibility import TAU_CUTOFF as TAU_CUTOFF
 from .visibility import count_lookups as count_lookups
 from .visibility import march_lookups as march_lookups
+from .visibility import num_steps as num_steps
 from .visibility import occupied_box as occupied_box
+from .visibility import plain_transmittance as plain_transmittance
 from .visibility import transfer_at as transfer_at
 from .visibility import transmittance as transmittance
 
@@ -49,7 +51,6 @@ __all__ = [
     "build_occupancy",
     "full_occupancy",
     "setup_rays",
-    "check_chunk",
     "segment",
     "step_weights",
     "sigma_at",
@@ -77,9 +78,12 @@ __all__ = [
     "sweep_lookups",
     "transfer_at",
     "transmittance",
+    "plain_transmittance",
+    "num_steps",
     "count_lookups",
     "march_lookups",
     "occupied_box",
     "DEFAULT_DIRECTIONS",
+    "DEFAULT_STEP_VOXELS",
     "TAU_CUTOFF",
 ]

@@ -153,6 +153,7 @@ def test_rerun_into_same_folder_is_allowed_other_is_refused(tiny, tmp_path, caps
 
 
 @pytest.mark.parametrize("case", ["malformed", "unknown_key", "bad_value", "missing_volume",
+                                  "corrupt_npz_volume",
                                   "corrupt_volume", "missing_exr", "corrupt_exr",
                                   "missing_config", "bad_set", "bad_sweep"])
 def test_bad_input_exits_2_with_one_line(case, tmp_path, capsys):
@@ -175,6 +176,10 @@ def test_bad_input_exits_2_with_one_line(case, tmp_path, capsys):
         (tmp_path / "bad.vdb").write_bytes(b"not a vdb at all, just bytes" * 4)
         cfg.write_text('[scene]\nkind = "file"\npath = "bad.vdb"\n')
         expect = "bad.vdb"
+    elif case == "corrupt_npz_volume":  # one .npz reader: run exits 2 as info does
+        (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 truncated")
+        cfg.write_text('[scene]\nkind = "file"\npath = "bad.npz"\n')
+        expect = "bad.npz: not a readable .npz"
     elif case == "missing_exr":
         cfg.write_text('[light]\nkind = "envmap"\npath = "sky.exr"\n')
         expect = "sky.exr"
