@@ -1,7 +1,7 @@
 """Multiple scattering (issue 14): what each bounce costs, and the image error each
 extra bounce removes, against the fitted fields' own error, on both clouds.
 
-Run:  python experiments/bench_bounces.py [--quick] [--size N] [--bounces 1,2,...]
+Run:  python -m experiments.bench_bounces [--quick] [--size N] [--bounces 1,2,...]
                                           [--converged M] [--g 0,0.6] [--scenes default,wdas]
 Out:  experiments/results/bench_bounces.json and .md (``--quick``: the ``_quick`` files,
       git-ignored) and the Markdown tables printed; ``--merge`` keeps the file's clouds
@@ -60,27 +60,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import _common as C  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+from shfit.app.config import load_config
+from shfit.app.run import RunSetup, dense_resolution, fit_model
+from shfit.app.run import timed as first_call
+from shfit.fields import multiscatter as msc
+from shfit.fields.base import DenseGrid
+from shfit.fields.dense import dense_grid_sweep
+from shfit.render import image as render
+from shfit.sampling import place_samples
+from shfit.transport.sun import SunFitted, SunGrid, sun_transmittance_at, sun_transmittance_grid
+from shfit.transport.visibility import transfer_at
 
-from shfit.app.config import load_config  # noqa: E402
-from shfit.app.run import RunSetup, dense_resolution, fit_model  # noqa: E402
-from shfit.app.run import timed as first_call  # noqa: E402
-from shfit.fields import multiscatter as msc  # noqa: E402
-from shfit.fields.base import DenseGrid  # noqa: E402
-from shfit.fields.dense import dense_grid_sweep  # noqa: E402
-from shfit.render import image as render  # noqa: E402
-from shfit.sampling import place_samples  # noqa: E402
-from shfit.transport.sun import SunFitted, SunGrid, sun_transmittance_at, sun_transmittance_grid  # noqa: E402
-from shfit.transport.visibility import transfer_at  # noqa: E402
+from . import _common as C
 
 #: The albedo of every run here (issue 14: clouds scatter ~99% of what they extinguish).
 ALBEDO = 0.99

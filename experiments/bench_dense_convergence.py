@@ -2,7 +2,7 @@
 convergence in its node count, in field error and in image error, on the default scene
 at two optical thicknesses.
 
-Run:  python experiments/bench_dense_convergence.py [--quick] [--sigma 12,3]
+Run:  python -m experiments.bench_dense_convergence [--quick] [--sigma 12,3]
 Out:  experiments/results/bench_dense_convergence.json (``--quick``: ``_quick.json``)
       and a printed table.
 
@@ -27,15 +27,13 @@ No timed assertions; build and render seconds are recorded for orientation only.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import jax.numpy as jnp
+import numpy as np
 
-import _common as C  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+from . import _common as C
 
 ROOT = Path(__file__).resolve().parents[1]
 NODES, NODES_QUICK = (16, 32, 64, 96), (16, 32)

@@ -4,9 +4,9 @@ fields (from the swept 64-node grid, and straight from scattered samples), the l
 partition of unity and the global polynomial, each unweighted and importance-weighted,
 in float32 and float16 storage.
 
-    python experiments/bench_fields.py            # default scene + Disney cloud (~10+ min)
-    python experiments/bench_fields.py --quick    # default scene at 32^3, small (< 3 min)
-    python experiments/bench_fields.py --render-floor [--label after]   # Tucker renders only
+    python -m experiments.bench_fields            # default scene + Disney cloud (~10+ min)
+    python -m experiments.bench_fields --quick    # default scene at 32^3, small (< 3 min)
+    python -m experiments.bench_fields --render-floor [--label after]   # Tucker renders only
 
 Writes ``experiments/results/bench_fields.json`` and ``.md`` (``--quick``:
 ``bench_fields_quick.*``, git-ignored). ``--render-floor`` times only the Tucker fields'
@@ -53,23 +53,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import (
-    REPEATS,
-    ROOT,
-    equal_error,
-    finish_facts,
-    fmt_bytes,
-    fnum,
-    image_error,
-    interleaved,
-    log,
-    machine_facts,
-    results_path,
-    spearman,
-    timed,
-    write_json,
-    write_text,
-)
 
 import shfit
 from shfit.app.config import load_config
@@ -90,6 +73,24 @@ from shfit.render.shading import make_lit_shader
 from shfit.sampling import place_samples
 from shfit.transport.march import check_chunk, setup_rays
 from shfit.transport.visibility import transfer_at
+
+from ._common import (
+    REPEATS,
+    ROOT,
+    equal_error,
+    finish_facts,
+    fmt_bytes,
+    fnum,
+    image_error,
+    interleaved,
+    log,
+    machine_facts,
+    results_path,
+    spearman,
+    timed,
+    write_json,
+    write_text,
+)
 
 SCENES = {"default": "configs/default.toml", "wdas": "configs/wdas_cloud.toml"}
 #: Floor of the dilated node weights (relative to their mean): empty space still pins

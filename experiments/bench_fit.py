@@ -22,7 +22,7 @@ Grid subsampling (documented): the full N x K x d grid runs for ``global`` and
 ``lstsq`` (45 cases); MLS, local and RBF run at K = 16 only, d in {1, 2}. ``--quick``
 keeps N in {1e3, 1e4}, K = 16, d in {1, 3}, the real case at 1000 samples.
 
-    python experiments/bench_fit.py [--quick]    # writes experiments/results/bench_fit.json
+    python -m experiments.bench_fit [--quick]    # writes experiments/results/bench_fit.json
                                                  # (--quick: bench_fit_quick.json)
 
 Timing (`_common.timed`): fit and evaluation times are the median of `_common.REPEATS`
@@ -43,7 +43,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import REPEATS, finish_facts, machine_facts, results_path, timed, write_json
 from numpy.polynomial import legendre
 from scipy.interpolate import RBFInterpolator
 
@@ -56,6 +55,8 @@ from shfit.fields.poly import (
     fit_polynomial,
     num_terms,
 )
+
+from ._common import REPEATS, finish_facts, machine_facts, results_path, timed, write_json
 
 N_HELD_OUT = 10_000
 EVAL_POINTS = {"global": 100_000, "local": 100_000, "mls": 10_000, "rbf": 10_000,

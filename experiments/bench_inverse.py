@@ -34,10 +34,10 @@ Sun. A direct sun's direction and strength from the fitting view's reference ren
 (`fit_light(..., fit_sun_dir=True)`): from the coarse scan's guess, from a guess 20
 degrees off, and under 1% noise; the held-out view relit with the recovered sky and sun.
 
-    python experiments/bench_inverse.py            # full: 41 min at load 20 -> 11
+    python -m experiments.bench_inverse            # full: 41 min at load 20 -> 11
                                                    # (2 cores; the memory part's four
                                                    # 32^3 compiles: 13 min of it)
-    python experiments/bench_inverse.py --quick    # smoke (16^3, 2 views, 4 iterations):
+    python -m experiments.bench_inverse --quick    # smoke (16^3, 2 views, 4 iterations):
                                                    # *_quick.json
 """
 
@@ -51,14 +51,6 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import (
-    finish_facts,
-    image_error,
-    log,
-    machine_facts,
-    results_path,
-    write_json,
-)
 
 from shfit.core.volume import Volume
 from shfit.fields.base import Exact
@@ -77,6 +69,15 @@ from shfit.render.image import Camera, TransferImages, relight, render_reference
 from shfit.scene import lighting as L
 from shfit.scene import scenes as scenes
 from shfit.transport.sun import Sun
+
+from ._common import (
+    finish_facts,
+    image_error,
+    log,
+    machine_facts,
+    results_path,
+    write_json,
+)
 
 #: Mitsuba's tutorial clamps its grid to ``[1e-6, 1]`` (densities of O(1)); ours too.
 DENSITY_CLAMP = 1.0

@@ -1,6 +1,6 @@
 """The paper's table: dense SH grid (naive and swept) against fitted fields, side by side.
 
-Run:  python experiments/bench_paper.py [--quick] [--scenes paper,wdas,smoke] [--size N]
+Run:  python -m experiments.bench_paper [--quick] [--scenes paper,wdas,smoke] [--size N]
 Out:  experiments/results/bench_paper.json (atomic), bench_paper.md (the tables) and
       bench_paper_<scene>_fronts.png (the Pareto fronts), and a printed copy of the
       Markdown; ``--quick`` writes bench_paper_quick.* and bench_paper_<scene>_fronts_quick.png
@@ -117,13 +117,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
-from _common import (
+
+from shfit.app.config import config_from_dict, config_to_dict, load_config
+from shfit.app.run import fit_model
+from shfit.core import metrics as metrics
+from shfit.core.sh import sphere_rule
+from shfit.fields.dense import dense_field, dense_grid_sweep, grid_points
+from shfit.fields.tucker import grid_shape
+from shfit.render import image as render
+from shfit.sampling import density_samples
+from shfit.transport.visibility import count_lookups, transfer_at
+
+from ._common import (
     FIELD_TARGETS,
     REPEATS,
     RESULTS,
@@ -137,6 +147,7 @@ from _common import (
     TUCKER_SAMPLE_GRID_QUICK,
     WDAS,
     BenchScene,
+    dense_front_at,
     exact_images,
     finish_facts,
     fmt_bytes,
@@ -154,16 +165,6 @@ from _common import (
     write_json,
     write_text,
 )
-
-from shfit.app.config import config_from_dict, config_to_dict, load_config
-from shfit.app.run import fit_model
-from shfit.core import metrics as metrics
-from shfit.core.sh import sphere_rule
-from shfit.fields.dense import dense_field, dense_grid_sweep, grid_points
-from shfit.fields.tucker import grid_shape
-from shfit.render import image as render
-from shfit.sampling import density_samples
-from shfit.transport.visibility import count_lookups, transfer_at
 
 ROOT = RESULTS.parents[1]
 
@@ -470,7 +471,7 @@ def bench_scene(sc: BenchScene, a) -> dict:
             rows[name]["image"] = image_error(img, ref)
     base = a.dense_baseline if a.dense_baseline in a.dense else a.dense[-1]
     add_ratios(rows, base)
-    eq = equal_error(rows)
+    eq = equal_flip_matches(rows)
     return dict(scene=sc.facts(), dense_baseline=base, rows=rows,
                 timed_size=a.size, error_size=a.size, equal_error=eq,
                 placement=placement, weight_pairs=weight_pairs(rows, eq),
@@ -498,7 +499,10 @@ def _flip(r):
     return r.get("image", {}).get("flip")
 
 
-def equal_error(rows) -> dict:
+def equal_flip_matches(rows) -> dict:
+    """The equal-FLIP matches of one scene's rows: discrete (``fit_matching_dense``,
+    ``dense_matching_fit``: over the configurations run) and, the headline, each fit on
+    the dense front (`dense_front_at`, ``interp``); the JSON's ``equal_error``."""
     fits = {k: r for k, r in rows.items() if r["kind"] == "fitted" and _flip(r) is not None}
     sweeps = {k: r for k, r in rows.items() if r["kind"] == "dense" and r["build"] == "sweep"}
     out = dict(definition="FLIP at the error size against the reference; "
@@ -554,52 +558,6 @@ def equal_error(rows) -> dict:
                      render_ratio_interp=ratio(ip["render_s"], f.get("render_s")))
         out["dense_matching_fit"].append(e)
     return out
-
-
-def dense_front(sweeps: dict) -> list[str]:
-    """The dense grids on the error front: by storage, each with a lower FLIP than every
-    smaller grid (a bigger grid of no lower error is off the front)."""
-    front, best = [], math.inf
-    for k in sorted(sweeps, key=lambda k: sweeps[k]["storage_bytes"]):
-        if _flip(sweeps[k]) < best:
-            front.append(k)
-            best = _flip(sweeps[k])
-    return front
-
-
-def dense_front_at(rows: dict, sweeps: dict, flip: float) -> dict:
-    """The dense grid of exactly this FLIP: storage, swept and naive build time and
-    render time interpolated log-log in FLIP between the two grids of the dense front
-    that bracket it. ``bracketed`` False (and no figures) when the FLIP lies outside
-    the front (``above``: worse than the coarsest grid run; ``below``: better than the
-    finest)."""
-    front = dense_front(sweeps)
-    flips = [_flip(sweeps[k]) for k in front]
-    if not front or flip > flips[0]:
-        return dict(bracketed=False, side="above", front=front)
-    if flip < flips[-1]:
-        return dict(bracketed=False, side="below", front=front)
-    for i in range(len(front) - 1):
-        if flips[i] >= flip >= flips[i + 1]:
-            g, d = sweeps[front[i]], sweeps[front[i + 1]]
-            break
-    else:  # flip equals the only grid's
-        g = d = sweeps[front[0]]
-    gn, dn = rows[f"dense_naive@{g['longest']}"], rows[f"dense_naive@{d['longest']}"]
-
-    def at(key, lo=g, hi=d):
-        if lo is hi or _flip(lo) == _flip(hi):
-            return hi.get(key)
-        if lo.get(key) is None or hi.get(key) is None:
-            return None
-        t = (math.log(flip) - math.log(_flip(lo))) / (math.log(_flip(hi))
-                                                      - math.log(_flip(lo)))
-        return math.exp(math.log(lo[key]) + t * (math.log(hi[key]) - math.log(lo[key])))
-
-    return dict(bracketed=True, between=[front[i] if g is not d else front[0],
-                                         front[i + 1] if g is not d else front[0]],
-                storage_bytes=at("storage_bytes"), sweep_s=at("precompute_s"),
-                naive_s=at("precompute_s", gn, dn), render_s=at("render_s"), front=front)
 
 
 def weight_pairs(rows, eq) -> list[dict]:
@@ -931,7 +889,7 @@ def _runs_lines(result: dict) -> list[str]:
 def markdown(result: dict, a) -> str:
     m = result["machine"]
     L = ["# The paper's table, measured", "",
-         f"`python experiments/bench_paper.py{' --quick' if a.quick else ''}` on "
+         f"`python -m experiments.bench_paper{' --quick' if a.quick else ''}` on "
          f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}"
          f" ({m['backend']}); load average "
          f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "

@@ -1,9 +1,9 @@
 """Sample refinement objective: FLIP at equal sample count for ``[sampling] refine``
 none / probes / image (issue 15 item 3).
 
-    python experiments/bench_refine.py --quick   # 32^3 default scene, 32^2, 100 samples,
+    python -m experiments.bench_refine --quick   # 32^3 default scene, 32^2, 100 samples,
                                                  # 32 directions, 250 probes, 5 LM steps
-    python experiments/bench_refine.py           # 48^2, 200 samples, 64 directions,
+    python -m experiments.bench_refine           # 48^2, 200 samples, 64 directions,
                                                  # 500 probes, 10 LM steps
 
 The quick run is a smoke run of every arm, not a result: LM's Jacobian is 3n JVPs of a
@@ -28,11 +28,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from _common import ROOT, finish_facts, image_error, log, machine_facts, results_path, write_json
-
 from shfit.app import config as C
 from shfit.app import run as E
 from shfit.app.cache import Cache
+
+from ._common import ROOT, finish_facts, image_error, log, machine_facts, results_path, write_json
 
 ARMS = (("none", "probes"), ("lm", "probes"), ("lm", "image"))
 

@@ -1,6 +1,6 @@
 """Render-time benchmark: each transfer field vs the reference vs the bare march.
 
-Run:  python experiments/bench_render.py [--quick]
+Run:  python -m experiments.bench_render [--quick]
 Out:  experiments/results/bench_render.json (atomic; ``--quick``:
       bench_render_quick.json), a printed table, and EXR/PNG images in
       experiments/results/bench_render_images/ (git-ignored).
@@ -52,17 +52,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import (
-    REPEATS,
-    WDAS,
-    finish_facts,
-    interleaved,
-    log,
-    machine_facts,
-    results_path,
-    timed,
-    write_json,
-)
 
 from shfit.core import metrics as metrics
 from shfit.core.volume import normalized_box, resampled, y_up_to_z_up
@@ -76,6 +65,18 @@ from shfit.sampling import density_samples
 from shfit.scene import lighting as lighting
 from shfit.scene.scenes import make_scene
 from shfit.transport.visibility import transfer_at
+
+from ._common import (
+    REPEATS,
+    WDAS,
+    finish_facts,
+    interleaved,
+    log,
+    machine_facts,
+    results_path,
+    timed,
+    write_json,
+)
 
 TARGET_MEAN_TAU = 4.0
 DISNEY = WDAS

@@ -1,8 +1,8 @@
 """Sample placement benchmark: probe field error per strategy and count, the adaptive
 trajectory, and optimistix refinement before/after.
 
-    python experiments/bench_sampling.py            # full: 48^3 clouds, 100..800 samples
-    python experiments/bench_sampling.py --quick    # smoke: 24^3, 50/100 samples
+    python -m experiments.bench_sampling            # full: 48^3 clouds, 100..800 samples
+    python -m experiments.bench_sampling --quick    # smoke: 24^3, 50/100 samples
 
 For each scene (``sphere_cloud`` and ``cumulus``), every strategy places the same
 counts; exact SH (`transfer_at`) at the samples; the same fit models (the paper's
@@ -35,12 +35,12 @@ import time
 import warnings
 from pathlib import Path
 
-from _common import finish_facts, machine_facts, results_path, timed, write_json
-
 import shfit
 from shfit import sampling as S
 from shfit.core.metrics import field_rel_rms
 from shfit.fields.poly import fit_local, fit_polynomial, fit_polynomial_in_box
+
+from ._common import finish_facts, machine_facts, results_path, timed, write_json
 
 BASELINES = ("isosurface", "primitives", "uniform", "density", "jittered_grid")
 

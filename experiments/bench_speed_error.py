@@ -1,6 +1,6 @@
 """Speed against error: sweeps, the render floor, visibility throughput, relighting.
 
-Run:  python experiments/bench_speed_error.py [--quick] [--scene default|wdas|smoke]
+Run:  python -m experiments.bench_speed_error [--quick] [--scene default|wdas|smoke]
 Out:  experiments/results/bench_speed_error.json (atomic), bench_speed_error.md, and
       bench_speed_error_{render,precompute,storage}.png (image error against render time,
       precompute time and storage, one panel per light, the dense front and the Pareto
@@ -85,7 +85,20 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import (
+
+from shfit.app.config import config_from_dict, config_to_dict, load_config
+from shfit.app.plots import pareto_front
+from shfit.app.run import fit_model
+from shfit.core import metrics as metrics
+from shfit.fields.dense import dense_field, dense_grid_sweep
+from shfit.fields.poly import fit_polynomial
+from shfit.fields.tucker import grid_shape
+from shfit.render import image as render
+from shfit.sampling import density_samples
+from shfit.scene import lighting as lighting
+from shfit.transport.visibility import transfer_at
+
+from ._common import (
     FIELD_TARGETS,
     REPEATS,
     RESULTS,
@@ -125,18 +138,6 @@ from _common import (
     write_json,
     write_text,
 )
-
-from shfit.app.config import config_from_dict, config_to_dict, load_config
-from shfit.app.plots import pareto_front
-from shfit.app.run import fit_model
-from shfit.core import metrics as metrics
-from shfit.fields.dense import dense_field, dense_grid_sweep
-from shfit.fields.poly import fit_polynomial
-from shfit.fields.tucker import grid_shape
-from shfit.render import image as render
-from shfit.sampling import density_samples
-from shfit.scene import lighting as lighting
-from shfit.transport.visibility import transfer_at
 
 ROOT = RESULTS.parents[1]
 #: The relighting pair: transfer images rendered once, relit from the first to the second.
@@ -686,7 +687,7 @@ def markdown(res, a) -> str:
     m = res["machine"]
     names = res["lights"]
     L = ["# Speed against error", "",
-         f"`python experiments/bench_speed_error.py{' --quick' if a.quick else ''}"
+         f"`python -m experiments.bench_speed_error{' --quick' if a.quick else ''}"
          f"{'' if a.scene == 'default' else ' --scene ' + a.scene}` on "
          f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}; load average "
          f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "

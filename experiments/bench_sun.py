@@ -1,7 +1,7 @@
 """The direct sun and the Henyey-Greenstein phase: what they cost, and re-lighting a
 fixed view under a new sun against Mitsuba 3's re-render at equal FLIP (issue 14).
 
-Run:  python experiments/bench_sun.py [--quick] [--size N]
+Run:  python -m experiments.bench_sun [--quick] [--size N]
 Out:  experiments/results/bench_sun.json (``--quick``: bench_sun_quick.json) and a
       printed summary.
 
@@ -25,23 +25,20 @@ Scene: ``configs/default.toml`` (64^3 sphere cloud, sky + direct sun, g = 0.6), 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import numpy as np
 
-import _common as C  # noqa: E402
-import numpy as np  # noqa: E402
+from shfit.app.config import load_config
+from shfit.app.run import RunSetup, dense_resolution
+from shfit.fields.dense import dense_field
+from shfit.fields.poly import fit_polynomial
+from shfit.render import image as render
+from shfit.sampling import density_samples
+from shfit.transport.sun import Sun, sun_grid
+from shfit.transport.visibility import transfer_at
 
-from shfit.app.config import load_config  # noqa: E402
-from shfit.app.run import RunSetup, dense_resolution  # noqa: E402
-from shfit.fields.dense import dense_field  # noqa: E402
-from shfit.fields.poly import fit_polynomial  # noqa: E402
-from shfit.render import image as render  # noqa: E402
-from shfit.sampling import density_samples  # noqa: E402
-from shfit.transport.sun import Sun, sun_grid  # noqa: E402
-from shfit.transport.visibility import transfer_at  # noqa: E402
+from . import _common as C
 
 #: The second sun of the re-lighting test (the config's is [0.5, -0.4, 0.75]).
 NEW_SUN_DIR = (-0.6, 0.3, 0.55)

@@ -1,6 +1,6 @@
 """Benchmark: density lookups per second of the visibility march and the dense grids.
 
-Run:  python experiments/bench_visibility.py [--quick] [--only-new]
+Run:  python -m experiments.bench_visibility [--quick] [--only-new]
 Writes experiments/results/bench_visibility.json (``--only-new``:
 bench_visibility_thick.json; ``--quick``: ``*_quick.json``) atomically and prints a
 table.
@@ -36,15 +36,18 @@ directions), (b) vs step at 256 directions (reference step 1/8 voxel).
 Thick cloud (``thick``): sphere_cloud 64^3 at sigma_scale 12 (the default) and 48, 2048
 points drawn proportional to density (`shfit.sampling.density_samples`), 256
 directions, 4 bands, the current march against the one of git revision
-``--baseline-rev`` (loaded from git into a side module, same process, interleaved
-repeats). ``lookups_done`` is `shfit.transport.visibility.march_lookups` (steps inside the
+``--baseline-rev``: the same measurement (`experiments._march_side`) run in a
+subprocess on each code, the baseline's in a temporary ``git worktree`` of that
+revision (first on ``PYTHONPATH``), one after the other, joined here.
+``lookups_done`` is `shfit.transport.visibility.march_lookups` (steps inside the
 occupied box up to the cutoff; the baseline's is `count_lookups`, all steps to the box
 exit); ``Mlookups_per_s`` divides each march's own lookups by its time, ``points_per_s``
 is what users feel.
 
-Reference render (``reference``): `shfit.render.image.render_reference` at 64x64 on
+Reference render (``reference``): `shfit.render.render_reference` at 64x64 on
 ``make_scene("sphere_cloud", 64)``, 512 directions, the bench_render camera and sky,
-with the current ``transmittance`` and the baseline's (patched into `shfit.transport.visibility`).
+each code's own renderer in its own process (results written before the worktree
+comparison patched the baseline's ``transmittance`` into the current renderer).
 
 The machine is shared: ``os.getloadavg()`` is recorded beside the numbers.
 
@@ -56,16 +59,24 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
+import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import (
+
+from shfit.core.sh import sphere_rule
+from shfit.sampling import density_samples
+from shfit.scene.scenes import PAPER_RESOLUTION, make_scene
+from shfit.transport import visibility as vis
+
+from ._common import (
     REPEATS,
     ROOT,
     bench_dense,
@@ -73,105 +84,97 @@ from _common import (
     cloud_points,
     finish_facts,
     gather_limit,
-    interleaved,
     machine_facts,
     results_path,
     write_json,
 )
 
-from shfit.core.sh import sphere_rule
-from shfit.render import image as render
-from shfit.sampling import density_samples
-from shfit.scene import lighting as lighting
-from shfit.scene.scenes import PAPER_RESOLUTION, make_scene
-from shfit.transport import visibility as vis
-
 #: The march before early termination and empty-space skipping.
 BASELINE_REV = "4d3d8cd"
+#: The side measurement run on each code (the current tree and the baseline's worktree).
+SIDE = Path(__file__).resolve().with_name("_march_side.py")
 
 
-def load_baseline(rev):
-    """`shfit.transport.visibility` as of git revision ``rev``, as module
-    ``shfit._vis_baseline``."""
-    src = subprocess.check_output(["git", "show", f"{rev}:shfit/transport/visibility.py"], cwd=ROOT,
-                                  text=True)
-    spec = importlib.util.spec_from_loader("shfit._vis_baseline", loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "shfit"
-    sys.modules[mod.__name__] = mod
-    exec(compile(src, f"shfit/transport/visibility.py@{rev}", "exec"), mod.__dict__)
-    return mod
+@contextlib.contextmanager
+def worktree(rev: str):
+    """A temporary ``git worktree`` of ``rev`` (detached), removed afterwards."""
+    path = Path(tempfile.mkdtemp(prefix="shfit_baseline_")) / "tree"
+    subprocess.run(["git", "worktree", "add", "--detach", str(path), rev], cwd=ROOT,
+                   check=True, capture_output=True, text=True)
+    try:
+        yield path
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", str(path)], cwd=ROOT,
+                       capture_output=True, text=True)
+        shutil.rmtree(path.parent, ignore_errors=True)
 
 
-def bench_thick(base, repeats, n_points=2048, directions=256, bands=4, res=64,
-                sigmas=(12.0, 48.0)):
+def side(tree: Path, out: Path, quick: bool, repeats: int) -> dict:
+    """`experiments._march_side` run on the ``shfit`` of ``tree`` (a subprocess, ``tree``
+    first on ``PYTHONPATH`` and its working directory): its JSON, arrays loaded."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(tree)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
+    cmd = [sys.executable, str(SIDE), "--out", str(out), "--repeats", str(repeats)]
+    subprocess.run(cmd + (["--quick"] if quick else []), cwd=tree, env=env, check=True)
+    res = json.loads((out / "side.json").read_text())
+    for r in res["thick"]:
+        r["values"] = np.load(out / r["values"])
+    res["reference"]["image"] = np.load(out / res["reference"]["image"])
+    return res
+
+
+def _record(t: dict, key: str) -> dict:
+    stem = key[:-2]
+    return {key: t["median_s"], f"{stem}_min_s": t["min_s"], f"{stem}_max_s": t["max_s"],
+            "compile_s": t["compile_s"], "repeats": t["repeats"]}
+
+
+def compare(rev: str, quick: bool, repeats: int) -> tuple[list[dict], dict]:
+    """The thick-cloud march and the reference render, measured by `side` on the
+    current tree and on a worktree of ``rev``, one after the other (not interleaved:
+    two processes), joined: per cloud a row for each code with its lookups (the
+    baseline's `count_lookups`, all steps to the box exit; the current
+    `march_lookups`), the speedup and the largest transfer difference."""
+    with tempfile.TemporaryDirectory(prefix="shfit_side_") as tmp:
+        with worktree(rev) as tree:
+            base = side(tree, Path(tmp) / "baseline", quick, repeats)
+            if not Path(base["shfit"]).is_relative_to(tree.resolve()):
+                raise RuntimeError(f"the baseline side imported {base['shfit']}, not the "
+                                   f"worktree of {rev} at {tree}")
+        cur = side(ROOT, Path(tmp) / "current", quick, repeats)
     rows = []
-    dirs, _ = sphere_rule(directions)
-    for sigma in sigmas:
-        vol = make_scene("sphere_cloud", res, sigma_scale=sigma).volume
-        pts = density_samples(vol, n_points, seed=0)
-        load = os.getloadavg()
-        times = interleaved({
-            "baseline": lambda vol=vol, pts=pts: base.transfer_at(vol, pts, bands,
-                                                                  directions=directions),
-            "current": lambda vol=vol, pts=pts: vis.transfer_at(vol, pts, bands,
-                                                                directions=directions),
-        }, repeats)
+    for b, c in zip(base["thick"], cur["thick"], strict=True):
+        vol = make_scene("sphere_cloud", c["res"], sigma_scale=c["sigma_scale"]).volume
+        pts = density_samples(vol, c["points"], seed=0)
+        dirs, _ = sphere_rule(c["directions"])
         box = vis.count_lookups(vol, pts, dirs)
         done = vis.march_lookups(vol, pts, dirs)
         V = np.asarray(vis.transmittance(vol, pts, dirs, tau_cutoff=float("inf")))
-        t_cur = vis.transfer_at(vol, pts, bands, directions=directions)
-        t_base = base.transfer_at(vol, pts, bands, directions=directions)
-        for name, lookups in (("baseline", box), ("current", done)):
-            t = times[name]
-            run, comp = t.median_s, t.compile_s
-            rows.append(dict(method=f"transfer_at[{name}]", sigma_scale=sigma,
-                             shape=[res] * 3, points=n_points, directions=directions,
-                             bands=bands, lookups_done=lookups, lookups_box=box,
-                             **t.record("run_s"), points_per_s=n_points / run,
-                             Mlookups_per_s=lookups / run / 1e6, loadavg=list(load)))
-            print(f"thick sigma {sigma:4.0f} {name:8s} run {run:7.3f}s compile {comp:5.2f}s"
-                  f" {n_points / run:9.0f} points/s {lookups / run / 1e6:7.1f} M lookups/s"
-                  f" ({lookups / 1e6:.1f} M lookups; load {load[0]:.1f})", flush=True)
+        for name, t, lookups in (("baseline", b, box), ("current", c, done)):
+            run = t["median_s"]
+            rows.append(dict(method=f"transfer_at[{name}]", sigma_scale=c["sigma_scale"],
+                             shape=[c["res"]] * 3, points=c["points"],
+                             directions=c["directions"], bands=c["bands"],
+                             lookups_done=lookups, lookups_box=box,
+                             **_record(t, "run_s"), points_per_s=c["points"] / run,
+                             Mlookups_per_s=lookups / run / 1e6))
+            print(f"thick sigma {c['sigma_scale']:4.0f} {name:8s} run {run:7.3f}s compile "
+                  f"{t['compile_s']:5.2f}s {c['points'] / run:9.0f} points/s "
+                  f"{lookups / run / 1e6:7.1f} M lookups/s", flush=True)
         rows[-1].update(
-            speedup=times["baseline"].median_s / times["current"].median_s,
+            speedup=b["median_s"] / c["median_s"],
             frac_rays_terminated=float(np.mean(V < np.exp(-vis.TAU_CUTOFF["float32"]))),
-            max_abs_diff_vs_baseline=float(jnp.max(jnp.abs(t_cur - t_base))))
-    return rows
-
-
-def bench_reference(base, repeats, size=64, directions=512):
-    vol = make_scene("sphere_cloud", 64).volume
-    env = lighting.sky((0.25, 0.45, 1.0), (0.95, 0.95, 1.0), (0.35, 0.3, 0.25),
-                       sun_dir=(0.6, -0.5, 0.65), sun_size_deg=3.0, sun_strength=30.0)
-    cam = render.Camera((0.35, -3.2, 0.45), (0.0, 0.0, 0.0), fov=42.0, width=size,
-                        height=size)
-    occ = render.build_occupancy(vol)
-    current = vis.transmittance
-
-    def run(tr):
-        def fn():
-            vis.transmittance = tr
-            try:
-                return render.render_reference(vol, env, cam, directions=directions,
-                                               occupancy=occ)
-            finally:
-                vis.transmittance = current
-        return fn
-
-    load = os.getloadavg()
-    times = interleaved({"baseline": run(base.transmittance), "current": run(current)},
-                        repeats)
-    a, b = np.asarray(run(base.transmittance)()), np.asarray(run(current)())
-    out = dict(size=size, directions=directions, loadavg=list(load),
-               max_abs_diff=float(np.abs(a - b).max()), max_value=float(np.abs(a).max()))
-    for name, t in times.items():
-        r, c = t.median_s, t.compile_s
-        out[name] = t.record("render_s")
-        print(f"render_reference {size}^2 {directions} dirs {name:8s} {r:7.2f}s"
-              f" (compile {c:.1f}s; load {load[0]:.1f})", flush=True)
-    out["speedup"] = times["baseline"].median_s / times["current"].median_s
-    return out
+            max_abs_diff_vs_baseline=float(np.max(np.abs(c["values"] - b["values"]))))
+    rb, rc = base["reference"], cur["reference"]
+    a, b = rb["image"], rc["image"]
+    ref = dict(size=rc["size"], directions=rc["directions"],
+               max_abs_diff=float(np.abs(a - b).max()), max_value=float(np.abs(a).max()),
+               baseline=_record(rb, "render_s"), current=_record(rc, "render_s"),
+               speedup=rb["median_s"] / rc["median_s"],
+               note="each code's own render_reference, in its own process")
+    print(f"render_reference {rc['size']}^2 {rc['directions']} dirs: baseline "
+          f"{rb['median_s']:.2f}s, current {rc['median_s']:.2f}s", flush=True)
+    return rows, ref
 
 
 @contextlib.contextmanager
@@ -222,9 +225,7 @@ def main():
     args.out = args.out or results_path(
         "bench_visibility_thick" if args.only_new else "bench_visibility", q)
     machine = machine_facts()
-    base = load_baseline(args.baseline_rev)
-    thick = bench_thick(base, args.repeats, n_points=256 if q else 2048, res=24 if q else 64)
-    reference = bench_reference(base, max(1, args.repeats - 1), size=16 if q else 64)
+    thick, reference = compare(args.baseline_rev, q, args.repeats)
     if args.only_new:
         result = dict(machine=finish_facts(machine), quick=q,
                       baseline_rev=args.baseline_rev, thick=thick, reference=reference)

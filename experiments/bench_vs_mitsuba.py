@@ -37,7 +37,7 @@ at zero). Every table row that reports an error records ``timed_size`` and
 and ``bench_vs_mitsuba.png`` (error against time, log-log); ``--quick`` writes
 ``bench_vs_mitsuba_quick.json``/``.png`` instead.
 
-    python experiments/bench_vs_mitsuba.py [--quick] [--size 64] [--variant llvm_ad_rgb]
+    python -m experiments.bench_vs_mitsuba [--quick] [--size 64] [--variant llvm_ad_rgb]
 """
 
 from __future__ import annotations
@@ -46,25 +46,6 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from _common import (
-    REPEATS,
-    WDAS,
-    finish_facts,
-    image_error,
-    interleaved,
-    log,
-    machine_facts,
-    mitsuba_match,
-    mitsuba_sweep,
-    mitsuba_variant,
-    pixel_reference,
-    public_sweep,
-    ratio,
-    results_path,
-    save_figure,
-    timed,
-    write_json,
-)
 
 from shfit import transfer_at
 from shfit.core.volume import normalized_box, resampled, y_up_to_z_up
@@ -85,6 +66,26 @@ from shfit.render.image import (
 from shfit.sampling import density_samples
 from shfit.scene.lighting import project_sh, sky
 from shfit.scene.scenes import make_scene
+
+from ._common import (
+    REPEATS,
+    WDAS,
+    finish_facts,
+    image_error,
+    interleaved,
+    log,
+    machine_facts,
+    mitsuba_match,
+    mitsuba_sweep,
+    mitsuba_variant,
+    pixel_reference,
+    public_sweep,
+    ratio,
+    results_path,
+    save_figure,
+    timed,
+    write_json,
+)
 
 #: Sub-pixels per axis of the pixel-averaged reference (Mitsuba's box filter); its
 #: residual footprint error is O(h^2 / (24 s^2)) of the image's Laplacian.

@@ -1,20 +1,20 @@
 """Where the multiple-scattering tests' allowances come from: our exact single scattering
 plus the dense grid's bounces 2..N against long Mitsuba 3 runs (issue 14).
 
-Run:  python experiments/mitsuba_allowances.py [--quick] [--spp 256] [--seeds 16]
+Run:  python -m experiments.mitsuba_allowances [--quick] [--spp 256] [--seeds 16]
                                               [--g 0,0.6,-0.3] [--scenes ...]
                                               [--bounces 2,8] [--grid N]
 Out:  experiments/results/mitsuba_allowances.json (``--quick``: ``_quick.json``) and a
       printed table.
 
-For every case of ``tests/test_mitsuba.py``'s multiple-scattering tests (the 16^3
-Gaussian blob, procedural cloud and Disney cloud at albedo 0.99 under the sky and a
+For every case of ``tests/interop/test_mitsuba.py``'s multiple-scattering tests (the
+16^3 Gaussian blob, procedural cloud and Disney cloud at albedo 0.99 under the sky and a
 direct sun, HG g = 0 and 0.6, N = 2 and 8 bounces; the Disney cloud is skipped without
-``../shared/data``) it renders our image the way the tests do (`test_mitsuba._ours`: the
-reference plus `test_mitsuba._ms_extra`'s bounces on the volume's own 16^3 grid, 64
-directions) and ``volpath`` with ``max_depth = N + 1`` at ``--seeds`` x ``--spp``
-(Mitsuba's noise then 16x below the tests' 16 x 16), and reports, over the pixels the
-medium covers:
+``../shared/data``) it renders our image the way the tests do, with what they share
+(`shfit.testing`: `pixel_image`, the reference plus `bounces_extra`'s bounces on the
+volume's own 16^3 grid, 64 directions) and ``volpath`` with ``max_depth = N + 1`` at
+``--seeds`` x ``--spp`` (Mitsuba's noise then 16x below the tests' 16 x 16), and
+reports, over the pixels the medium covers:
 
 - ``global``: the summed difference, ours minus Mitsuba, as a fraction of our bounces'
   light (the tests' global allowance is the largest ``|global|`` over the scenes a test
@@ -38,47 +38,55 @@ sphere_cloud --g 0 --bounces 2 --grid 32``.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "tests"))
+import numpy as np
 
-import _common as C  # noqa: E402
-import numpy as np  # noqa: E402
+from shfit import testing as T
+
+from . import _common as C
 
 #: The tests' per-pixel pass fraction and the floor of a pixel's bounce light.
 PASS_QUANTILE = 97.0
 BOUNCE_FLOOR = 0.05
 
 
-def measure(tm, scene: str, g: float, bounces: int, seeds: int, spp: int,
+def _wdas():
+    """The Disney cloud z-up in the normalised box (as the tests load it); raises
+    FileNotFoundError without ``../shared/data``."""
+    from shfit.core.volume import normalized_box, y_up_to_z_up
+    from shfit.io.volumes import load_volume
+
+    if not C.WDAS.is_file():
+        raise FileNotFoundError(f"{C.WDAS} is absent")
+    return normalized_box(y_up_to_z_up(load_volume(C.WDAS)))
+
+
+def measure(scene: str, g: float, bounces: int, seeds: int, spp: int,
             grid: int | None = None) -> dict:
     from shfit.interop import mitsuba as sm
     from shfit.transport.sun import Sun
 
-    vol = tm.MS_SCENES[scene]()
-    env, sun = tm._sky(sun=False), Sun(tm.SUN_DIR, tm.SUN_IRRADIANCE)
-    cam = tm._camera(tm.MS_SMALL)
+    vol = T.ms_scene(scene, _wdas)
+    env, sun = T.agreement_sky(sun=False), Sun(T.SUN_DIR, T.SUN_IRRADIANCE)
+    cam = T.agreement_camera(T.MS_SMALL)
     t0 = time.perf_counter()
-    ours, fine, bl = tm._ours(vol, env, cam, tm._ms_extra(vol, env, sun, bounces, g, grid),
-                              phase_g=g, sun=sun)
+    ours, fine, bl = T.pixel_image(vol, env, cam,
+                                   T.bounces_extra(vol, env, sun, bounces, g, grid),
+                                   phase_g=g, sun=sun)
     t1 = time.perf_counter()
     s = np.asarray(sm.render_mitsuba_seeds(vol, env, cam, spp=spp, seeds=range(seeds),
-                                           variant=tm.VARIANT, max_depth=bounces + 1,
+                                           variant=T.VARIANT, max_depth=bounces + 1,
                                            phase_g=g, sun=sun), np.float64)
     t2 = time.perf_counter()
     mean, se = s.mean(0), s.std(0, ddof=1) / np.sqrt(s.shape[0])
-    foot_abs, _ = tm._footprint_residual(fine, tm.SUPERSAMPLE)
-    _, d = cam.rays()
-    covered = np.abs(ours - np.asarray(env.radiance(d))) > 1e-3 * np.mean(ours)
+    foot_abs, _ = T.footprint_residual(fine, T.SUPERSAMPLE)
+    covered = T.covered_pixels(ours, env, cam)
     diff = ours - mean
     total_bl = float(np.sum(np.abs(bl[covered])))
     B = np.maximum(np.abs(bl), BOUNCE_FLOOR * float(np.mean(np.abs(bl[covered]))))
-    b0 = tm.REF_REL_BIAS * np.abs(ours) + tm.FOOTPRINT_FACTOR * foot_abs
-    need = np.sqrt(np.maximum((diff / tm.Z_PASS) ** 2 - se**2, 0.0))
+    b0 = T.reference_budget(ours, foot_abs)
+    need = np.sqrt(np.maximum((diff / T.Z_PASS) ** 2 - se**2, 0.0))
     a = np.maximum(need - b0, 0.0) / B
     return {
         "scene": scene, "g": g, "bounces": bounces, "seeds": seeds, "spp": spp,
@@ -102,22 +110,20 @@ def main(argv=None) -> int:
     ap.add_argument("--bounces", default="2,8", help="N values (comma list)")
     ap.add_argument("--grid", type=int, default=None, help="bounce grid nodes a side")
     args = ap.parse_args(argv)
-    import test_mitsuba as tm
-
     facts = C.machine_facts()
     spp = args.spp or (64 if args.quick else 256)
     scenes = (args.scenes.split(",") if args.scenes else
-              ["gaussian_blob"] if args.quick else list(tm.MS_SCENES))
+              ["gaussian_blob"] if args.quick else list(T.MS_SCENES))
     rows = []
     for scene in scenes:
         try:
-            tm.MS_SCENES[scene]()
-        except BaseException as e:  # the Disney cloud skips (pytest.skip) without data
+            T.ms_scene(scene, _wdas)
+        except (OSError, ValueError) as e:  # the Disney cloud is skipped without data
             C.log(f"{scene}: skipped ({type(e).__name__}: {e})")
             continue
         for g in (float(x) for x in args.g.split(",")):
             for n in (int(x) for x in args.bounces.split(",")):
-                r = measure(tm, scene, g, n, args.seeds, spp, args.grid)
+                r = measure(scene, g, n, args.seeds, spp, args.grid)
                 rows.append(r)
                 C.log(f"{scene:14s} g={g:<4} N={n}: global {r['global']:+.4f} "
                       f"(se {r['global_se']:.4f}), per pixel {r['per_pixel']:.3f}, "

@@ -1,31 +1,19 @@
-"""experiments/bench_paper.py's bookkeeping (no benchmark runs here): issue 11's targets
+"""experiments.bench_paper's bookkeeping (no benchmark runs here): issue 11's targets
 from a small table of rows, the equal-FLIP interpolation they read, and the resume rule
 of an interrupted run."""
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def bp():
-    sys.path.insert(0, str(ROOT / "experiments"))  # bench_paper imports _common
-    try:
-        spec = importlib.util.spec_from_file_location("bench_paper",
-                                                      ROOT / "experiments" / "bench_paper.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        yield mod
-    finally:
-        sys.path.remove(str(ROOT / "experiments"))
+    return importlib.import_module("experiments.bench_paper")  # imports shfit (jax)
 
 
 def _rows():
@@ -55,7 +43,7 @@ def _rows():
 
 def test_field_targets_interpolate_on_the_dense_front(bp):
     rows = _rows()
-    eq = bp.equal_error(rows)
+    eq = bp.equal_flip_matches(rows)
     t = {x["key"]: x for x in bp.field_targets(rows, eq)}
     # Two fields at FLIP <= 0.01: local (bracketed) and MLS (finer than every grid).
     assert t["flip_at"]["pair"] == "mls@1000" and t["flip_at"]["reached"] is True
@@ -82,12 +70,12 @@ def test_field_targets_none_at_the_flip(bp):
     rows = _rows()
     for k in ("local@1000", "mls@1000"):
         del rows[k]
-    t = {x["key"]: x for x in bp.field_targets(rows, bp.equal_error(rows))}
+    t = {x["key"]: x for x in bp.field_targets(rows, bp.equal_flip_matches(rows))}
     assert t["flip_at"]["reached"] is False
     assert t["storage"]["reached"] is False and t["precompute"]["reached"] is False
     assert "none at <= 0.01" in t["storage"]["target"]
     no_fits = {k: r for k, r in rows.items() if r["kind"] != "fitted"}
-    assert bp.field_targets(no_fits, bp.equal_error(no_fits)) == []
+    assert bp.field_targets(no_fits, bp.equal_flip_matches(no_fits)) == []
 
 
 def test_fit_names(bp):

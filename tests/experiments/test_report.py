@@ -1,33 +1,35 @@
-"""experiments/report.py: tables written from result JSON, --check, provenance flags.
+"""experiments.report: tables written from result JSON, --check, provenance flags, and
+the staleness rule (`experiments._stale`: definitions compared as code).
 
-Each test points the script at a temporary folder (results, docs and Markdown files of
-its own, and for the staleness test a git repository of its own), so nothing here
+Each test points the report at a temporary folder (results, docs and Markdown files of
+its own, and for the staleness tests a git repository of its own), so nothing here
 reads the project's committed results.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
-from pathlib import Path
+import types
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from experiments import _paper_blocks, _provenance, _stale
+from experiments import report as report_module
 
 
 @pytest.fixture
 def report(tmp_path, monkeypatch):
-    spec = importlib.util.spec_from_file_location("report", ROOT / "experiments" / "report.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    """The report's entry points, its results and docs folders under ``tmp_path``."""
     (tmp_path / "experiments" / "results").mkdir(parents=True)
     (tmp_path / "docs").mkdir()
-    monkeypatch.setattr(mod, "ROOT", tmp_path)
-    monkeypatch.setattr(mod, "RESULTS", tmp_path / "experiments" / "results")
-    monkeypatch.setattr(mod, "DEFAULT_METRICS", tmp_path / "docs" / "default_metrics.json")
-    return mod
+    monkeypatch.setattr(_provenance, "ROOT", tmp_path)
+    monkeypatch.setattr(_provenance, "RESULTS", tmp_path / "experiments" / "results")
+    monkeypatch.setattr(_provenance, "DEFAULT_METRICS",
+                        tmp_path / "docs" / "default_metrics.json")
+    return types.SimpleNamespace(main=report_module.main, RESULTS=_provenance.RESULTS,
+                                 flags=_provenance.flags, script_of=_provenance.script_of,
+                                 _fit_label=_paper_blocks._fit_label)
 
 
 def _machine(commit="0" * 40, dirty=False):
@@ -126,8 +128,9 @@ def _repo(tmp_path):
         "shfit/b.py": "x = 1\n",
         "shfit/c.py": "C = 1\n",
         "shfit/unrelated.py": "U = 1\n",
+        "experiments/__init__.py": "",
         "experiments/_common.py": "from shfit import C\n",
-        "experiments/bench_render.py": "import numpy\nfrom _common import C\n"
+        "experiments/bench_render.py": "import numpy\nfrom ._common import C\n"
                                        "from shfit.a import f\n",
     }
     for rel, text in files.items():
@@ -139,23 +142,36 @@ def _repo(tmp_path):
 
 
 def _change(tmp_path, rel, text, msg):
+    (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
     (tmp_path / rel).write_text(text)
-    _git(tmp_path, "commit", "-q", "-am", msg)
+    _git(tmp_path, "add", "-A")
+    _git(tmp_path, "commit", "-q", "-m", msg)
     return _git(tmp_path, "rev-parse", "HEAD")
 
 
-def test_measured_modules_follow_imports(report, tmp_path):
+def test_measured_code_follows_imports_and_names(report, tmp_path):
     _repo(tmp_path)
     script = report.script_of("bench_render", _render_json(_machine()))
     assert script == tmp_path / "experiments" / "bench_render.py"
+    for command in ("python -m experiments.bench_render --quick", "bench_render.py --quick"):
+        got = report.script_of("x", dict(machine=dict(command=command)))
+        assert got == tmp_path / "experiments" / "bench_render.py", command
+    assert report.script_of("default_metrics", dict(machine=dict(
+        command="shfit run configs/default.toml"))) == tmp_path / "shfit" / "app" / "cli.py"
+    tree = _stale.WorkTree(tmp_path)
     # a: imported; b: a's function-local relative import; c: re-exported by the package
     # and imported through _common; not unrelated.py, not the package's __init__.py.
-    assert report.measured_modules(script) == ["shfit/a.py", "shfit/b.py", "shfit/c.py"]
-    assert report.script_of("default_metrics", dict(machine=dict(
-        command="shfit run configs/default.toml"))) == tmp_path / "shfit" / "cli.py"
+    mods = _stale.closure(tree, "experiments/bench_render.py")
+    assert mods[0] == "experiments/bench_render.py"
+    assert sorted(m for m in mods if m.startswith("shfit/")) == \
+        ["shfit/a.py", "shfit/b.py", "shfit/c.py"]
+    # By name: f (used by the script), x (b.x inside f), C (through _common); not U.
+    got = _stale.reached(tree, "experiments/bench_render.py")
+    assert {n: [p for p, _ in v] for n, v in got.items()} == \
+        {"C": ["shfit/c.py"], "f": ["shfit/a.py"], "x": ["shfit/b.py"]}
 
 
-def test_stale_only_when_a_measured_module_changed(report, tmp_path, capsys):
+def test_stale_only_when_measured_code_changed(report, tmp_path, capsys):
     one = _repo(tmp_path)
 
     def flags(obj):
@@ -168,23 +184,23 @@ def test_stale_only_when_a_measured_module_changed(report, tmp_path, capsys):
     _change(tmp_path, "shfit/unrelated.py", "U = 2\n", "two: unrelated")
     _change(tmp_path, "shfit/__init__.py", "from .c import C as C\n", "three: init")
     _change(tmp_path, "experiments/bench_render.py",
-            "from _common import C\nfrom shfit.a import f\n", "four: the script")
+            "from ._common import C\nfrom shfit.a import f\n", "four: the script")
     assert flags(_render_json(_machine(one))) == ""
-    # A module reached only transitively (a's function-local import) changes: stale,
+    # A definition reached only transitively (b.x in a's function) changes: stale,
     # naming it.
     five = _change(tmp_path, "shfit/b.py", "x = 2\n", "five: b")
     f = flags(_render_json(_machine(one)))
-    assert "stale" in f and "shfit/b.py" in f and "shfit/a.py" not in f
+    assert "stale" in f and "x (shfit/b.py)" in f and "shfit/a.py" not in f
     assert flags(_render_json(_machine(five))) == ""  # measured after the change
     # A docstring and a comment change, the code does not: still fresh; code: stale.
     _change(tmp_path, "shfit/b.py", '"""The b module."""\n# x is two\nx = 2\n', "doc: b")
     assert flags(_render_json(_machine(five))) == ""
     _change(tmp_path, "shfit/b.py", '"""The b module."""\nx = 3\n', "code: b")
-    assert "shfit/b.py" in flags(_render_json(_machine(five)))
+    assert "x (shfit/b.py)" in flags(_render_json(_machine(five)))
     _change(tmp_path, "shfit/b.py", "x = 2\n", "back: b")
     # Through _common's package import: stale.
     _change(tmp_path, "shfit/c.py", "C = 2\n", "six: c")
-    assert "shfit/c.py" in flags(_render_json(_machine(five)))
+    assert "C (shfit/c.py)" in flags(_render_json(_machine(five)))
     # Dirty, unrecorded and unknown commits.
     six = _git(tmp_path, "rev-parse", "HEAD")
     f = flags(_render_json(_machine(six, dirty=True)))
@@ -201,6 +217,60 @@ def test_stale_only_when_a_measured_module_changed(report, tmp_path, capsys):
     capsys.readouterr()
     assert report.main(["--check", "--files", str(md)]) == 0
     assert "flag: experiments/results/bench_render.json: stale" in capsys.readouterr().out
+
+
+_MODULE_A = '''"""Module a."""
+
+from . import b
+
+
+def f(n):
+    """Twice b's x, n times."""
+    return [2 * b.x] * n
+
+
+def g():
+    return f(1)
+'''
+
+
+def test_moved_definitions_and_rewritten_imports_stay_fresh(report, tmp_path):
+    """The restructuring's case: a function moved to another module (the package
+    subdivided), the imports rewritten, a docstring reworded: fresh. Its body changed:
+    stale, naming it. A new definition it reaches: stale (appeared)."""
+    _repo(tmp_path)
+    one = _change(tmp_path, "shfit/a.py", _MODULE_A, "a: f and g")
+
+    def flags():
+        p = _write(report, "bench_render", _render_json(_machine(one)))
+        return " ".join(report.flags("bench_render", p, json.loads(p.read_text())))
+
+    # f moves to shfit/core/twice.py, a.py and the script import it from there, b moves
+    # to shfit/core/b.py; the docstrings change.
+    _change(tmp_path, "shfit/core/__init__.py", "from .twice import f as f\n", "core")
+    _change(tmp_path, "shfit/core/b.py", "x = 1\n", "move b")
+    (tmp_path / "shfit" / "b.py").unlink()
+    _change(tmp_path, "shfit/core/twice.py",
+            '"""Twice."""\n\nfrom shfit.core import b\n\n\ndef f(n):\n'
+            '    """Twice x, n times (moved)."""\n    return [2 * b.x] * n\n', "move f")
+    _change(tmp_path, "shfit/a.py", '"""Module a, after the move."""\n\nfrom .core import f\n'
+            '\n\ndef g():\n    return f(1)\n', "a imports f")
+    _change(tmp_path, "experiments/bench_render.py",
+            "import numpy\nfrom ._common import C\nfrom shfit.core import f\n",
+            "script imports from the new home")
+    assert flags() == ""
+    # The body changes: stale, naming f (and only f).
+    _change(tmp_path, "shfit/core/twice.py",
+            'from shfit.core import b\n\n\ndef f(n):\n    return [3 * b.x] * n\n', "f: 3x")
+    f = flags()
+    assert "stale" in f and "f (shfit/core/twice.py)" in f
+    assert "g (" not in f and "x (" not in f
+    # Back to the measured body, then f calls a new helper: the helper appeared.
+    _change(tmp_path, "shfit/core/twice.py",
+            'from shfit.core import b\n\n\ndef _twice(v):\n    return 2 * v\n\n\n'
+            'def f(n):\n    return [_twice(b.x)] * n\n', "f: a helper")
+    f = flags()
+    assert "_twice (appeared, shfit/core/twice.py)" in f and "f (shfit/core/twice.py)" in f
 
 
 def test_paper_fields_from_json(report, tmp_path):

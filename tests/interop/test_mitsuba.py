@@ -20,8 +20,8 @@ Conventions, each pinned by one test (see shfit/interop/mitsuba.py's docstring):
   relation; N = 8 at g = -0.3 with isotropic bounces) and
   `test_multiple_scattering_cloud_agreement` (the procedural and the Disney cloud:
   N = 2 and 8 at g = 0, N = 8 at g = 0.6), the last two at 16^3 with stated, measured
-  allowances for the bounces (`BOUNCE_GRID_ALLOWANCE`, `SIMILARITY_ALLOWANCE`,
-  `NEGATIVE_G_ALLOWANCE`).
+  allowances for the bounces (`shfit.testing.BOUNCE_GRID_ALLOWANCE`,
+  `SIMILARITY_ALLOWANCE`, `NEGATIVE_G_ALLOWANCE`).
 
 **The agreement invariant** (`test_agreement`). Mitsuba renders ``SEEDS`` independent
 images of ``SPP`` samples each; per pixel and channel we take their mean ``m`` and
@@ -70,42 +70,27 @@ from shfit.core.camera import Camera  # noqa: E402
 from shfit.core.volume import Volume, normalized_box, resampled, sample_density, y_up_to_z_up  # noqa: E402
 from shfit.interop import mitsuba as sm  # noqa: E402
 from shfit.render.reference import render_reference  # noqa: E402
-from shfit.scene.lighting import Environment, constant, sky  # noqa: E402
+from shfit.scene.lighting import Environment, constant  # noqa: E402
 from shfit.scene.scenes import empty_scene, gaussian_blob, make_scene  # noqa: E402
-
-VARIANT = "scalar_rgb"
-
-#: Mitsuba renders per scene and samples per pixel in each (independent seeds).
-SEEDS = 16
-SPP = 16
-#: Image size of the agreement tests, and our sub-pixel grid per pixel.
-SIZE = 24
-SUPERSAMPLE = 2
-#: Our reference's directions in the agreement tests.
-DIRECTIONS = 128
-#: Relative bias budget of our reference per pixel at ``DIRECTIONS`` directions and the
-#: default half-voxel steps. Measured (2-core CPU, float32, this test's scenes, camera
-#: and sky, 24^2 with 2x2 sub-pixels) against the same reference at 1024 directions:
-#: per-pixel relative difference p99 0.27% (blob), 1.85% (sphere_cloud), 0.80%
-#: (wdas_cloud at 48 voxels), max 2.9%. With the phase integrated directly (blob, the same
-#: measurement against 1024 directions): hg g = 0.6 p99 0.72% (max 0.93%),
-#: g = -0.3 p99 0.21%; the direct sun behind the blob at g = 0.6 p99 0.53% (max 0.78%),
-#: at g = 0 p99 0.10%; sphere_cloud at g = 0.6 p99 1.32% (max 2.4%).
-REF_REL_BIAS = 0.02
-#: The same for the image as a whole (the signed sum over the pixels): measured
-#: -0.009% (blob), -0.009% (sphere_cloud), -0.015% (wdas_cloud); the budget is 13 times
-#: the largest. HG and the direct sun (blob): +0.023% (g = 0.6), -0.012% (g = -0.3),
-#: +0.018% (sun, g = 0.6), -0.001% (sun, g = 0); sphere_cloud at g = 0.6 +0.010%:
-#: within the same budget.
-GLOBAL_REL_BIAS = 2e-3
-#: Safety factor on the Laplacian estimate of the residual footprint error (the
-#: estimate is exact for a quadratic image and rough at silhouettes).
-FOOTPRINT_FACTOR = 2.0
-Z_PASS = 3.0
-MIN_PASS_FRACTION = 0.97
-Z_MAX = 6.0
-OUTLIER_REL = 0.05
-Z_GLOBAL = 4.0
+from shfit.testing import (  # noqa: E402 - what the tests share with the benchmarks
+    MIN_PASS_FRACTION,
+    MS_SMALL,
+    SEEDS,
+    SPP,
+    SUN_DIR,
+    SUN_IRRADIANCE,
+    SUPERSAMPLE,
+    VARIANT,
+    Z_PASS,
+    agreement_camera,
+    agreement_check,
+    agreement_sky,
+    bounce_allowance,
+    bounces_extra,
+    ms_scene,
+    pixel_image,
+)
+from shfit.testing import MS_SCENES as MS_NAMES  # noqa: E402
 
 #: Float32 round-off of Mitsuba's bilinear envmap lookup against ours (both float32).
 ENV_RTOL = 1e-5
@@ -116,18 +101,6 @@ ENV_RTOL = 1e-5
 BACKGROUND_RTOL = 1e-2
 #: Mitsuba's gridvolume against our trilinear lookup (float32).
 GRID_ATOL = 1e-5
-
-
-def _sky(height=48, sun=True):
-    lobe = dict(sun_dir=(0.3, -0.5, 0.6), sun_size_deg=10.0, sun_strength=3.0) if sun else {}
-    return sky((0.2, 0.4, 1.0), (0.9, 0.8, 0.7), (0.3, 0.2, 0.1), height=height,
-               width=2 * height, **lobe)
-
-
-#: The direct sun of `test_sun_agreement`: behind the blob as the camera sees it
-#: (``sun_dir · d ≈ 0.7`` for the camera's rays), irradiance of the sky's lobe.
-SUN_DIR = (-0.3, 0.8, 0.4)
-SUN_IRRADIANCE = 3.0
 
 
 def _smooth_env(height=16):
@@ -141,10 +114,6 @@ def _smooth_env(height=16):
     return Environment(np.asarray(rgb, np.float32))
 
 
-def _camera(size=SIZE):
-    return Camera((0.0, -3.5, 0.8), (0.0, 0.0, 0.0), fov=40.0, width=size, height=size)
-
-
 # --------------------------------------------------------------------------------------
 # Conventions
 
@@ -152,7 +121,7 @@ def _camera(size=SIZE):
 def test_envmap_matches_radiance():
     rng = np.random.default_rng(0)
     env = Environment(rng.uniform(0.1, 2.0, (6, 10, 3)).astype(np.float32))
-    d = sm.to_mitsuba_dict(empty_scene(4).volume, env, _camera(4), variant_hint=VARIANT)
+    d = sm.to_mitsuba_dict(empty_scene(4).volume, env, agreement_camera(4), variant_hint=VARIANT)
     emitter = mi.load_dict(d["emitter"])
     dirs = rng.normal(size=(200, 3))
     dirs[:4] = [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0]]
@@ -208,7 +177,7 @@ def test_grid_convention(tmp_path):
     pts = rng.uniform(np.asarray(vol.bbox_min), np.asarray(vol.bbox_max), (300, 3))
     ours = np.asarray(sample_density(vol, pts.astype(np.float32)))
     for tmpdir in (None, tmp_path):
-        d = sm.to_mitsuba_dict(vol, constant(1.0), _camera(4), variant_hint=VARIANT,
+        d = sm.to_mitsuba_dict(vol, constant(1.0), agreement_camera(4), variant_hint=VARIANT,
                                tmpdir=tmpdir)
         grid = mi.load_dict(d["medium_box"]["interior"]["sigma_t"])
         it = mi.Interaction3f()
@@ -226,9 +195,9 @@ def test_grid_convention(tmp_path):
 
 def test_vol_file_equals_memory(tmp_path):
     vol = gaussian_blob(8, sigma_scale=4.0, albedo=(0.9, 0.7, 0.5)).volume
-    cam = _camera(8)
-    a = sm.render_mitsuba(vol, _sky(16), cam, spp=8, seed=3, variant=VARIANT)
-    b = sm.render_mitsuba(vol, _sky(16), cam, spp=8, seed=3, variant=VARIANT,
+    cam = agreement_camera(8)
+    a = sm.render_mitsuba(vol, agreement_sky(16), cam, spp=8, seed=3, variant=VARIANT)
+    b = sm.render_mitsuba(vol, agreement_sky(16), cam, spp=8, seed=3, variant=VARIANT,
                           tmpdir=tmp_path)
     assert (tmp_path / "volume.vol").is_file() and (tmp_path / "envmap.exr").is_file()
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
@@ -237,7 +206,7 @@ def test_vol_file_equals_memory(tmp_path):
 def test_max_depth_semantics():
     vol = gaussian_blob(12, sigma_scale=10.0, albedo=1.0).volume
     env = constant(1.0)
-    cam = _camera(12)
+    cam = agreement_camera(12)
     kw = dict(spp=8, seeds=range(SEEDS), variant=VARIANT)
     d1 = sm.render_mitsuba_seeds(vol, env, cam, max_depth=1, **kw)
     # max_depth=1: the background attenuated by the medium, nothing scattered in.
@@ -261,13 +230,13 @@ def test_bad_input():
     with pytest.raises(ValueError, match="inside the volume"):
         sm.to_mitsuba_dict(vol, constant(1.0), Camera((0.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
     with pytest.raises(ValueError, match="spp"):
-        sm.to_mitsuba_dict(vol, constant(1.0), _camera(4), spp=0)
+        sm.to_mitsuba_dict(vol, constant(1.0), agreement_camera(4), spp=0)
     with pytest.raises(ValueError, match="env"):
-        sm.to_mitsuba_dict(vol, np.ones((4, 8, 3)), _camera(4))
+        sm.to_mitsuba_dict(vol, np.ones((4, 8, 3)), agreement_camera(4))
     with pytest.raises(ValueError, match="variant"):
-        sm.to_mitsuba_dict(vol, constant(1.0), _camera(4), variant_hint="no_such_variant")
+        sm.to_mitsuba_dict(vol, constant(1.0), agreement_camera(4), variant_hint="no_such_variant")
     with pytest.raises(ValueError, match="seeds"):
-        sm.render_mitsuba_seeds(vol, constant(1.0), _camera(4), spp=1, seeds=[1, 1])
+        sm.render_mitsuba_seeds(vol, constant(1.0), agreement_camera(4), spp=1, seeds=[1, 1])
 
 
 # --------------------------------------------------------------------------------------
@@ -295,17 +264,6 @@ SCENES = {
 }
 
 
-def _footprint_residual(fine: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
-    """Residual footprint error of an ``s x s`` sub-pixel average: the midpoint rule
-    over a sub-pixel misses ``h^2/24 ∇²I``, i.e. ``Δ fine / 24`` with the fine image's
-    discrete Laplacian. Returns its per-pixel mean of ``|.|`` and its signed mean."""
-    p = np.pad(fine, ((1, 1), (1, 1), (0, 0)), mode="edge")
-    lap = (p[2:, 1:-1] + p[:-2, 1:-1] + p[1:-1, 2:] + p[1:-1, :-2] - 4 * p[1:-1, 1:-1]) / 24
-    H, W = fine.shape[0] // s, fine.shape[1] // s
-    return (np.abs(lap).reshape(H, s, W, s, 3).mean(axis=(1, 3)),
-            lap.reshape(H, s, W, s, 3).mean(axis=(1, 3)))
-
-
 def _dump(tmp_path, name, ours, mean):
     from shfit.io.images import write_exr, write_png
 
@@ -319,22 +277,6 @@ def _dump(tmp_path, name, ours, mean):
     return out
 
 
-def _ours(vol, env, cam, extra=None, **light):
-    """Our image in Mitsuba's pixels (`SUPERSAMPLE` x `SUPERSAMPLE` sub-pixel means of
-    the reference, plus ``extra(camera)``): ``(ours, fine, bounce_light)``, the fine
-    image and the pixel means of ``extra`` alone."""
-    s, size = SUPERSAMPLE, cam.width
-    fine_cam = Camera(cam.origin, cam.target, fov=cam.fov, width=size * s, height=size * s)
-    fine = np.asarray(render_reference(vol, env, fine_cam, directions=DIRECTIONS, **light),
-                      np.float64)
-    bounce_light = np.zeros((size, size, 3))
-    if extra is not None:
-        more = np.asarray(extra(fine_cam), np.float64)
-        fine = fine + more
-        bounce_light = more.reshape(size, s, size, s, 3).mean(axis=(1, 3))
-    return fine.reshape(size, s, size, s, 3).mean(axis=(1, 3)), fine, bounce_light
-
-
 def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.0, 0.0),
            **light):
     """The agreement invariant (module docstring) of our reference against Mitsuba's
@@ -344,36 +286,14 @@ def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.
     global)`` stated errors of the bounces as fractions of their light, added to the
     per-pixel budget ``b`` and to the global budget (`BOUNCE_GRID_ALLOWANCE`,
     `SIMILARITY_ALLOWANCE`)."""
-    ours, fine, bounce_light = _ours(vol, env, cam, extra, **light)
+    ours, fine, bounce_light = pixel_image(vol, env, cam, extra, **light)
     samples = sm.render_mitsuba_seeds(vol, env, cam, spp=SPP, seeds=range(SEEDS),
                                       variant=VARIANT, max_depth=max_depth, **light)
-    foot_abs, foot = _footprint_residual(fine, SUPERSAMPLE)
-    budget = (REF_REL_BIAS * np.abs(ours) + FOOTPRINT_FACTOR * foot_abs
-              + allowance[0] * np.abs(bounce_light))
-    a = sm.agreement(ours, samples, bias=budget, z_pass=Z_PASS,
-                     min_pass_fraction=MIN_PASS_FRACTION, z_max=math.inf)
-    diff = ours - a["mean"]
-    gross = (np.abs(a["z"]) > Z_MAX) & (np.abs(diff) > OUTLIER_REL * np.mean(ours))
-    # Global brightness over the pixels the medium covers (background pixels excluded).
-    _, d = cam.rays()
-    covered = np.abs(ours - np.asarray(env.radiance(d))) > 1e-3 * np.mean(ours)
-    g_diff = float(np.sum(diff[covered]))
-    g_se = float(np.sqrt(np.sum(a["se"][covered] ** 2)))
-    g_budget = float(GLOBAL_REL_BIAS * np.sum(ours[covered])
-                     + FOOTPRINT_FACTOR * abs(np.sum(foot[covered]))
-                     + allowance[1] * np.sum(np.abs(bounce_light[covered])))
-    ok_global = abs(g_diff) <= Z_GLOBAL * g_se + g_budget
-    summary = {k: v for k, v in a.items() if np.ndim(v) == 0}
-    summary.update(gross=int(gross.sum()), global_diff=g_diff, global_se=g_se,
-                   global_budget=g_budget, covered=int(covered.sum()),
-                   mean_abs_diff_over_mean=float(np.mean(np.abs(diff[covered]))
-                                                 / np.mean(ours[covered])),
-                   global_rel=g_diff / float(np.sum(ours[covered])),
-                   global_rel_of_bounces=g_diff / max(float(np.sum(bounce_light[covered])),
-                                                      1e-30))
+    ok, summary, mean = agreement_check(ours, fine, bounce_light, samples, env, cam,
+                                        allowance)
     print(f"\n[test_mitsuba] {name}: {summary}")
-    if not (a["passed"] and not gross.any() and ok_global):
-        _dump(tmp_path, name, ours, a["mean"])
+    if not ok:
+        _dump(tmp_path, name, ours, mean)
         pytest.fail(f"{name}: ours and Mitsuba disagree: {summary}")
     return summary
 
@@ -381,7 +301,7 @@ def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(SCENES))
 def test_agreement(name, tmp_path):
-    _agree(name, SCENES[name](), _sky(), _camera(), tmp_path)
+    _agree(name, SCENES[name](), agreement_sky(), agreement_camera(), tmp_path)
 
 
 @pytest.mark.slow
@@ -398,7 +318,8 @@ def test_hg_agreement(scene, g, tmp_path):
     of g flipped moves the summed
     difference over the covered pixels by +84 (g = 0.6) and -48 (g = -0.3), against a
     bound of about 1.5 to 3 (check 3)."""
-    _agree(f"hg_{scene}_{g}", SCENES[scene](), _sky(), _camera(), tmp_path, phase_g=g)
+    _agree(f"hg_{scene}_{g}", SCENES[scene](), agreement_sky(), agreement_camera(), tmp_path,
+           phase_g=g)
 
 
 @pytest.mark.slow
@@ -411,8 +332,8 @@ def test_sun_agreement(g, tmp_path):
     from shfit.transport.sun import Sun
 
     sun = Sun(SUN_DIR, SUN_IRRADIANCE)
-    _agree(f"sun_{g}", SCENES["gaussian_blob"](), _sky(sun=False), _camera(), tmp_path,
-           phase_g=g, sun=sun)
+    _agree(f"sun_{g}", SCENES["gaussian_blob"](), agreement_sky(sun=False),
+           agreement_camera(), tmp_path, phase_g=g, sun=sun)
 
 
 #: `test_pixel_definition`: Mitsuba's box-filtered pixels against our reference averaged
@@ -430,7 +351,7 @@ PIXEL_CENTRE_MIN = 2.0
 def test_pixel_definition():
     vol = gaussian_blob(12, sigma_scale=30.0, albedo=0.0).volume
     env = constant(1.0)
-    cam = _camera(8)
+    cam = agreement_camera(8)
     seeds = 8
     m = sm.render_mitsuba_seeds(vol, env, cam, spp=64, seeds=range(seeds), max_depth=1,
                                 variant=VARIANT)
@@ -472,7 +393,7 @@ def test_multiple_scattering_agreement(bounces, tmp_path):
     from shfit.transport.sun import Sun, sun_transmittance_grid
 
     vol = gaussian_blob(24, sigma_scale=8.0, albedo=0.99).volume
-    env, sun = _sky(sun=False), Sun(SUN_DIR, SUN_IRRADIANCE)
+    env, sun = agreement_sky(sun=False), Sun(SUN_DIR, SUN_IRRADIANCE)
     T = sun_transmittance_grid(vol, vol.shape, sun.direction)
     grid, _ = multiple_scattering(vol, vol.shape, 4, bounces, directions=MS_DIRECTIONS,
                                   sun_T=T)
@@ -481,95 +402,26 @@ def test_multiple_scattering_agreement(bounces, tmp_path):
     def extra(camera):
         return ms_image(vol, grid, jnp.asarray(l), camera, sun=sun)
 
-    _agree(f"ms_{bounces}", vol, env, _camera(), tmp_path, extra=extra,
+    _agree(f"ms_{bounces}", vol, env, agreement_camera(), tmp_path, extra=extra,
            max_depth=bounces + 1, sun=sun)
 
 
 # --------------------------------------------------------------------------------------
 # Multiple scattering with the HG phase (the similarity relation) and on clouds
 
-#: The small multiple-scattering tests: volumes and the bounce grid at 16^3, 16^2 images
-#: (every such test compiles the same kernels), the bounce operator's sphere rule.
-MS_SMALL = 16
-MS_SMALL_DIRECTIONS = 64
-
-#: Allowances of the bounces as ``(per pixel, global)`` fractions of our bounces' light
-#: (`_agree`), measured against long Mitsuba runs by `experiments/mitsuba_allowances.py`
-#: (16 seeds x 256 spp: its noise 16x below these tests'; results in
-#: ``experiments/results/mitsuba_allowances.json``) on the 16^3 scenes of these tests
-#: (albedo 0.99, the sky and the direct sun, 64-direction bounce grid at the volume's
-#: own 16^3): *global* the summed difference over the covered pixels, *per pixel* the
-#: 97th percentile of the smallest allowance with which a pixel passes the z-test (its
-#: bounce light floored at 5% of the mean). Each allowance is the largest figure over
-#: the scenes and bounce counts its tests run on, plus 25%.
-#:
-#: The bounce grid's own error (g = 0; the sweep's diffusion on a 16^3 grid, the
-#: transfer linear in optical depth over a segment): global N = 2 -0.8% (blob), -3.6%
-#: (sphere_cloud), -4.2% (wdas_cloud); N = 8 -2.2%, -4.1%, -3.0%; per pixel 0 (every
-#: case passes 97% of its pixels on the reference's own budget). Before the sweep took
-#: the transfer linear in optical depth, N = 2 was -39% / -11% on the clouds.
-BOUNCE_GRID_ALLOWANCE = (0.0, 0.053)
-#: The similarity relation (`shfit.fields.multiscatter`: HG bounces 2..N in the reduced medium,
-#: the forward part shaded with HG), g = 0.6, grid error included. N = 8: global -14.8%
-#: (blob), +4.1% (sphere_cloud), -0.5% (wdas_cloud); per pixel 0.040, 0.089, 0.024.
-#: N = 2 (the blob only): +34.8%, per pixel 0.128; N counts the reduced medium's
-#: isotropic events, so at N = 2 our bounces hold paths of more true events than
-#: Mitsuba's ``max_depth = 3`` (on sphere_cloud and wdas_cloud +53% / +51% at N = 2,
-#: measured, not tested). Sensitivity: leaving the bounces out is -65% (N = 2, blob) and
-#: -96% to -115% (N = 8) of our bounce light in the global check.
-SIMILARITY_ALLOWANCE = {2: (0.16, 0.435), 8: (0.11, 0.185)}
-#: HG g < 0: bounces 2..N with the isotropic phase in the medium as it is (no negative
-#: forward peak), single scattering exact HG; measured the same way at g = -0.3: global
-#: N = 2 +6.5% (blob), +6.8% (sphere_cloud), +2.5% (wdas_cloud); N = 8 +6.5%, +6.3%,
-#: +6.7%; per pixel at most 0.026. Sensitivity: leaving the bounces out is -93% to -98%.
-NEGATIVE_G_ALLOWANCE = (0.033, 0.085)
-
-
-def _ms_extra(vol, env, sun, bounces, g, grid=None):
-    """Our bounces 2..N (`shfit.fields.multiscatter.bounces_transfer` on the volume's own grid,
-    or ``grid`` nodes a side) as `_agree`'s ``extra``: the diffuse part shaded
-    isotropically, the forward part (g > 0) with HG."""
-    import jax.numpy as jnp
-
-    from shfit.fields.multiscatter import bounces_transfer
-    from shfit.render.image import ms_image
-    from shfit.scene.lighting import project_sh
-
-    b = bounces_transfer(vol, vol.shape if grid is None else grid, 4, bounces, phase_g=g,
-                         sun_dir=sun.direction, directions=MS_SMALL_DIRECTIONS)
-    l = jnp.asarray(project_sh(env, 4))
-
-    def extra(camera):
-        img = ms_image(vol, b.diffuse, l, camera, sun=sun)
-        if b.forward is not None:
-            img = img + ms_image(vol, b.forward, l, camera, sun=sun, phase_g=g)
-        return img
-
-    return extra
-
-
-def _wdas_small(n=MS_SMALL):
-    """The Disney cloud (sixteenth resolution) downsampled to ``n`` voxels, albedo 0.99;
-    skips when ``../shared/data`` does not hold it."""
-    return resampled(_wdas_file(), n).replace(sigma_scale=16.0, albedo=0.99)
-
-
-MS_SCENES = {
-    "gaussian_blob": lambda: gaussian_blob(MS_SMALL, sigma_scale=8.0, albedo=0.99).volume,
-    "sphere_cloud": lambda: make_scene("sphere_cloud", MS_SMALL, albedo=0.99).volume,
-    "wdas_cloud": _wdas_small,
-}
+#: The small multiple-scattering scenes (`shfit.testing.ms_scene`; the Disney cloud
+#: skips without ``../shared/data``).
+MS_SCENES = {name: functools.partial(ms_scene, name, _wdas_file) for name in MS_NAMES}
 
 
 def _ms_agree(scene, g, bounces, tmp_path):
     from shfit.transport.sun import Sun
 
     vol = MS_SCENES[scene]()
-    env, sun = _sky(sun=False), Sun(SUN_DIR, SUN_IRRADIANCE)
-    allowance = (SIMILARITY_ALLOWANCE[bounces] if g > 0 else
-                 NEGATIVE_G_ALLOWANCE if g < 0 else BOUNCE_GRID_ALLOWANCE)
-    return _agree(f"ms_{scene}_{g}_{bounces}", vol, env, _camera(MS_SMALL), tmp_path,
-                  extra=_ms_extra(vol, env, sun, bounces, g), max_depth=bounces + 1,
+    env, sun = agreement_sky(sun=False), Sun(SUN_DIR, SUN_IRRADIANCE)
+    allowance = bounce_allowance(g, bounces)
+    return _agree(f"ms_{scene}_{g}_{bounces}", vol, env, agreement_camera(MS_SMALL), tmp_path,
+                  extra=bounces_extra(vol, env, sun, bounces, g), max_depth=bounces + 1,
                   allowance=allowance, phase_g=g, sun=sun)
 
 
