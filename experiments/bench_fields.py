@@ -275,7 +275,7 @@ class Bench:
 
         def go():
             rays = setup_rays(self.volume, cam, s.render_step, s.occupancy, chunk)
-            return render._fused_all(self.volume, rays, s.render_step, chunk, shader, 3)[1]
+            return render.fused_march(self.volume, rays, s.render_step, chunk, shader, 3)[1]
         return go
 
     def render_floor(self, repeats: int = FLOOR_REPEATS) -> dict:

@@ -11,6 +11,7 @@ from .image import DEFAULT_STEP_VOXELS as DEFAULT_STEP_VOXELS
 from .image import T_CUTOFF as T_CUTOFF
 from .image import bare_march as bare_march
 from .image import default_sun_field as default_sun_field
+from .image import fused_march as fused_march
 from .image import ms_image as ms_image
 from .image import render_exact_sh as render_exact_sh
 from .image import render_image as render_image
@@ -43,6 +44,7 @@ __all__ = [
     "transfer_images",
     "render_image",
     "ms_image",
+    "fused_march",
     "render_exact_sh",
     "bare_march",
     "default_sun_field",

@@ -114,6 +114,7 @@ __all__ = [
     "relight",
     "render_image",
     "ms_image",
+    "fused_march",
     "render_exact_sh",
     "render_reference",
     "render_reference_images",
@@ -184,9 +185,11 @@ def _use_fused(field, fused, dtype) -> bool:
 # The fused one-pass path and the bare march
 
 
-def _fused_all(volume, rays: Rays, h, chunk, shader, channels):
-    """The fused march over all chunks: ``tau (n_pix,)``, ``acc (n_pix, channels)``
-    (device arrays) and the number of shaded samples."""
+def fused_march(volume, rays: Rays, h, chunk, shader, channels):
+    """The fused march over all chunks of ``rays`` (`shfit.transport.march.setup_rays`)
+    with ``shader`` (`shfit.render.shading`; None marches density alone): ``tau
+    (n_pix,)``, ``acc (n_pix, channels)`` (device arrays) and the number of shaded
+    samples. The loop `render_image`'s fused path and `bare_march` run."""
     dt = rays.o.dtype
     h_arr = jnp.asarray(h, dt)
     max_steps = jnp.asarray(rays.max_steps, jnp.int32)
@@ -215,7 +218,7 @@ def _transfer_images_fused(volume, field, light, K, camera, *, step, chunk, occu
     has_sun = sun is not None and light is None
     channels = (K + int(has_sun)) if light is None else 3
     shader = make_lit_shader(field, light, phase_g=phase_g, sun=sun, sun_T=sun_T)
-    tau, acc, count = _fused_all(volume, rays, h, chunk, shader, channels)
+    tau, acc, count = fused_march(volume, rays, h, chunk, shader, channels)
     H, W = camera.height, camera.width
     return TransferImages((acc / FOUR_PI).reshape(H, W, channels),
                           jnp.exp(-tau).reshape(H, W),
@@ -427,7 +430,7 @@ def bare_march(volume: Volume, camera: Camera, *, step: float | None = None,
     chunk = check_chunk("chunk", chunk, camera.width * camera.height)
     h = default_step(volume, step)
     rays = setup_rays(volume, camera, h, occupancy, chunk)
-    tau, _, _ = _fused_all(volume, rays, h, chunk, None, 0)
+    tau, _, _ = fused_march(volume, rays, h, chunk, None, 0)
     return jnp.exp(-tau).reshape(camera.height, camera.width)
 
 
