@@ -45,7 +45,7 @@ Per cloud and g (docs/design.md, physics: bounces):
    iteration: late bounces keep their shape and shrink by its dominant eigenvalue ``q``,
    taken as the ratio of the last two bounces' mean radiance; both last ratios and the
    tail's share are recorded): ``mean |diff| / mean`` over the pixels the cloud covers (as
-   tests/test_mitsuba.py) and HDR-FLIP (`_common.image_error`). Beside it the fitted
+   tests/interop/test_mitsuba.py) and HDR-FLIP (`_common.image_error`). Beside it the fitted
    fields' own error: the dense grid, the global and the local fit of the config's
    ``[fit]`` (exact SH at the config's ``[sampling]`` samples, the sun's transmittance
    fitted at the same samples, as `shfit.app.run`), single scattering against the
@@ -84,7 +84,7 @@ ALBEDO = 0.99
 #: The clouds: name -> config.
 SCENES = {"default": "configs/default.toml", "wdas": "configs/wdas_cloud.toml"}
 #: A pixel is covered by the cloud when the converged image differs from the background
-#: there by more than this fraction of its mean (tests/test_mitsuba.py's definition).
+#: there by more than this fraction of its mean (tests/interop/test_mitsuba.py's definition).
 COVERED_REL = 1e-3
 #: ``--quick``: fewer directions and samples (a smoke run, not a measurement).
 QUICK_OVERRIDES = ["visibility.directions=64", "render.reference_directions=128"]

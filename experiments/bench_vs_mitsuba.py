@@ -12,7 +12,7 @@ reference below costs four references, minutes each on 2 busy cores). Measured:
   (`shfit.interop.mitsuba.pixel_average_reference`: our reference on a 2x2 sub-pixel grid,
   box-filtered), so neither pays for the other's pixel definition. Mitsuba's own
   high-spp image is scored against both (``pixel_definition``: it agrees with the
-  pixel average, not with the centres; tests/test_mitsuba.py pins the agreement).
+  pixel average, not with the centres; tests/interop/test_mitsuba.py pins the agreement).
 - **Mitsuba over an spp sweep for each sampler** (`_common.MITSUBA_SAMPLERS`:
   independent, stratified, multijitter, ldsampler), scene load and a warm-up render
   (LLVM kernel compilation) timed apart from the renders (`_common.mitsuba_sweep`).

@@ -35,13 +35,13 @@ A (FP16_UNIT_ROUNDOFF max|c| + FP16_SUBNORMAL_ERROR)`` with the basis' amplifica
   `shfit.fields.poly.basis_amplification`), monomial ``A = m``; the polynomials state the
   sharper per-coefficient form ``max_r Σ_j sup|φ_j| δ(c_jr)``. Either is relative to
   the coefficients, so a basis whose coefficients dwarf the field (monomials at high
-  degree) loses digits of the field there (measured in tests/test_fit.py);
+  degree) loses digits of the field there (measured in tests/fields/test_poly.py);
 - local partition of unity: the cells' bound (the blend is convex and every cell
   is evaluated at ``|u| <= 1``) or the background's;
 - MLS: linear in its stored values with the local fits' Lebesgue constant
   ``Λ(q) = Σ_i |a_i(q)|`` (`shfit.fields.poly.MLS.lebesgue`), and its sample positions are
   stored too: for data that the local degree reproduces, exactly
-  ``|Δ| <= Λ (max|δ(y)| + |∇y|_1 max|δ(u)|)`` (tests/test_fit.py);
+  ``|Δ| <= Λ (max|δ(y)| + |∇y|_1 max|δ(u)|)`` (tests/fields/test_poly.py);
 - Tucker: a sum of products of five stored values (`shfit.fields.tucker.float16_error_bound`).
 """
 

@@ -68,7 +68,7 @@ does.
 Scalar albedo only (an RGB albedo would make every bounce's transfer a ``(K, 3)``
 matrix per node).
 
-**Measured** (2-core CPU shared at load ~10, float32; tests/test_mitsuba.py for the
+**Measured** (2-core CPU shared at load ~10, float32; tests/interop/test_mitsuba.py for the
 agreement). A bounce of the 24^3 Gaussian blob with 16 SH + 1 sun channels over 128
 directions takes 0.2-0.5 s after a 12 s compile; 32^3 x 17 channels x 256 directions
 3.9 s. At albedo 0.99 under the sky and a direct sun, the image of N bounces differs
@@ -92,7 +92,7 @@ with ``τ``-linear transfer -3.6% / -4.2%, -4.0% / -4.2%, -3.6% / -4.1%: what re
 does not shrink with the grid spacing (`experiments/mitsuba_allowances.py --scenes
 sphere_cloud,wdas_cloud --g 0 --bounces 2 --grid N`; the old sweep with ``PYTHONPATH``
 at a worktree of b1a37be). On the homogeneous ball (optically thin per cell,
-tests/test_multiscatter.py) the ``τ``-linear form is 2 points worse than the
+tests/fields/test_multiscatter.py) the ``τ``-linear form is 2 points worse than the
 distance-linear one at 16^3 (max 7.3% against 4.9%), both converging (2.3% / 1.5% at
 32^3). HG g = 0.6 by the similarity relation, N = 8: -14.8% (blob), +4.1%
 (sphere_cloud), -0.5% (Disney cloud); N = 2: +35%, +53%, +51% (unchanged by the

@@ -6,7 +6,7 @@ scene dictionary that renders the same image as `shfit.render.image.render_refer
 it. Mitsuba 3 is an optional extra (``pip install -e '.[mitsuba]'``); this module
 imports it lazily, so ``import shfit.interop.mitsuba`` works without it.
 
-Conventions (each pinned by a test in tests/test_mitsuba.py):
+Conventions (each pinned by a test in tests/interop/test_mitsuba.py):
 
 - **Integrator.** ``volpath`` with ``max_depth=2``: depth 1 is the emitter seen
   directly (through the medium, attenuated), depth 2 one scattering event lit by the
@@ -48,7 +48,7 @@ Conventions (each pinned by a test in tests/test_mitsuba.py):
 
 Comparison (`agreement`): Mitsuba's per-pixel mean and standard error over independent
 seeds against our image, with an explicit bias budget for our own quadrature; see
-tests/test_mitsuba.py's docstring for the invariant and its thresholds.
+tests/interop/test_mitsuba.py's docstring for the invariant and its thresholds.
 """
 
 from __future__ import annotations

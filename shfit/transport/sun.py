@@ -19,7 +19,7 @@ with the march's weights ``w_n`` (``Σ_n w_n ≈ ∫ T σ_t dt``) the sun's imag
   sweep along ``s`` (`sun_transmittance_grid`: the dense SH grid's sweep,
   `shfit.fields.dense`, with the single direction ``s``), trilinear at render time. Moving
   the sun costs one sweep. Its error is the sweep's numerical diffusion
-  (``O(h)`` in the grid spacing, tests/test_dense.py) plus trilinear interpolation.
+  (``O(h)`` in the grid spacing, tests/fields/test_dense.py) plus trilinear interpolation.
 - `SunExact`: `shfit.transport.visibility.transmittance` at every query (the exact and the
   reference renderers).
 - `SunFitted`: a fitted model of ``T`` (any `shfit.fields.poly` field of one value, fitted

@@ -6,7 +6,7 @@
 (`shfit.core.sh.sphere_rule`). The optical depth along each direction is a midpoint rule
 with a fixed step ``h`` from the point to the box exit; the last, partial step gets
 its true length, so for a density that is smooth along the ray the error is
-``O(h^2)`` (measured order in tests/test_visibility.py). Trilinear density follows
+``O(h^2)`` (measured order in tests/transport/test_visibility.py). Trilinear density follows
 `shfit.core.volume.sample_density` (clamped to the edge values inside the box; the march
 never leaves the box, so the outside-zero rule is implicit).
 

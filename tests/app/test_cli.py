@@ -123,7 +123,7 @@ def test_run_writes_complete_record(tiny, tmp_path, capsys):
 
 #: The page against the run's PNGs: both tone-map the same way (`shfit.app.viewer.tonemap`,
 #: `shfit.io.images.write_png`); they differ by float16 storage and float32 GPU round-off
-#: (one level each, tests/test_viewer.py), and relighting is linear where the run's
+#: (one level each, tests/app/test_viewer.py), and relighting is linear where the run's
 #: renders clamp negative in-scattering of a ringing fit at zero (none at this size).
 PAGE_VS_PNG_LSB = 2
 
