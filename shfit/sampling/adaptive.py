@@ -123,62 +123,18 @@ def adaptive_samples(volume: Volume, count: int, *, bands: int,
     volume = check_volume(volume)
     count = check_count(count)
     require_density(volume, "adaptive_samples")
-    tkw = dict(transfer_kw or {})
-    if fit_fn is None:
-        need = num_terms(degree)
-        if count < need:
-            raise ValueError(
-                f"adaptive_samples(count={count}): the sample budget is smaller than the"
-                f" {need} coefficients a degree-{degree} polynomial basis needs"
-            )
-        fit_fn = _default_fit_fn(degree)
-        n_basis = need
-    else:
-        n_basis = 1
+    fit_fn, n_basis = _resolve_fit(fit_fn, degree, count)
     if target_error is not None and not (np.isfinite(target_error) and target_error > 0):
         raise ValueError(f"target_error={target_error}: expected a positive error or None")
     if not (np.isfinite(jitter) and jitter >= 0):
         raise ValueError(f"jitter={jitter}: expected a finite number of voxels >= 0")
     s_probe, s_init, s_pick = _sub_seeds(seed, 3)
-    lo = np.asarray(volume.bbox_min, np.float64)
-    hi = np.asarray(volume.bbox_max, np.float64)
-    vox = (hi - lo) / np.asarray(volume.shape)
-
-    t_transfer = 0.0
-
-    def exact(p):
-        nonlocal t_transfer
-        t0 = time.perf_counter()
-        out = transfer_at(volume, jnp.asarray(p, volume.density.dtype), bands, **tkw)
-        out = jax.block_until_ready(out)
-        t_transfer += time.perf_counter() - t0
-        return out
-
-    if isinstance(probes, int | np.integer):
-        probes = density_samples(volume, check_count(probes, "probes"), seed=s_probe)
-    probes = jnp.asarray(probes, volume.density.dtype)
-    if probes.ndim != 2 or probes.shape[1] != 3 or probes.shape[0] == 0:
-        raise ValueError(f"probes: expected an int or an (P, 3) array; got {probes.shape}")
-    probe_values = exact(probes) if probe_values is None else jnp.asarray(probe_values)
-    if probe_values.shape != (probes.shape[0], bands * bands):
-        raise ValueError(f"probe_values: expected shape {(probes.shape[0], bands * bands)};"
-                         f" got {probe_values.shape}")
+    exact = _ExactTransfer(volume, bands, dict(transfer_kw or {}))
+    probes, probe_values = _probe_set(volume, probes, probe_values, bands, s_probe, exact)
     if test_probes is not None:
         test_probes = jnp.asarray(test_probes, volume.density.dtype)
         test_values = exact(test_probes) if test_values is None else jnp.asarray(test_values)
-
-    if initial is None:
-        initial = min(count, max(2 * n_basis, count // 4))
-    if isinstance(initial, int | np.integer):
-        initial = check_count(initial, "initial")
-        if initial > count:
-            raise ValueError(f"initial={initial}: expected at most count={count}")
-        points = isosurface_samples(volume, initial, seed=s_init)
-    else:
-        points = jnp.asarray(initial, volume.density.dtype)
-        if points.ndim != 2 or points.shape[1] != 3 or not 0 < points.shape[0] <= count:
-            raise ValueError(f"initial: expected an int or an (n0 <= count, 3) array;"
-                             f" got shape {points.shape}")
+    points = _initial_points(volume, initial, count, n_basis, s_init)
     if batch is None:
         batch = max(1, (count - points.shape[0]) // 8)
     batch = check_count(batch, "batch")
@@ -205,13 +161,83 @@ def adaptive_samples(volume: Volume, count: int, *, bands: int,
             break
         if n >= count:
             break
-        m = min(batch, count - n)
-        # Gumbel top-k: m distinct probes, drawn with probability ∝ e_i
-        keys = np.log(np.maximum(err_i, 1e-300)) + rng.gumbel(size=err_i.shape)
-        pick = np.argsort(-keys, kind="stable")[:m]
-        new = np.asarray(probes, np.float64)[pick] + jitter * vox * rng.uniform(-1, 1, (m, 3))
-        new = clip_to_box(new, volume)
+        new = _near_worst(volume, probes, err_i, min(batch, count - n), jitter, rng)
         points = jnp.concatenate([points, new], 0)
         values = jnp.concatenate([values, exact(new)], 0)
     return AdaptiveResult(points, values, field, tuple(traj), tuple(test_traj), probes,
-                          probe_values, reached, t_transfer, t_fit)
+                          probe_values, reached, exact.seconds, t_fit)
+
+
+def _resolve_fit(fit_fn, degree: int, count: int):
+    """``(fit_fn, n_basis)``: the default fit of ``degree`` (the budget checked against
+    its basis), or the given one (basis size 1: nothing to check)."""
+    if fit_fn is not None:
+        return fit_fn, 1
+    need = num_terms(degree)
+    if count < need:
+        raise ValueError(
+            f"adaptive_samples(count={count}): the sample budget is smaller than the"
+            f" {need} coefficients a degree-{degree} polynomial basis needs"
+        )
+    return _default_fit_fn(degree), need
+
+
+class _ExactTransfer:
+    """Exact SH transfer at points (one `transfer_at` call each), timing itself."""
+
+    def __init__(self, volume: Volume, bands: int, transfer_kw: dict):
+        self.volume, self.bands, self.kw = volume, bands, transfer_kw
+        self.seconds = 0.0
+
+    def __call__(self, p):
+        t0 = time.perf_counter()
+        out = transfer_at(self.volume, jnp.asarray(p, self.volume.density.dtype), self.bands,
+                          **self.kw)
+        out = jax.block_until_ready(out)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+
+def _probe_set(volume: Volume, probes, probe_values, bands: int, seed: int, exact):
+    """The validation probes ``(P, 3)`` (drawn by `density_samples` when ``probes`` is a
+    count) and their exact SH ``(P, K)`` (computed when not given), both checked."""
+    if isinstance(probes, int | np.integer):
+        probes = density_samples(volume, check_count(probes, "probes"), seed=seed)
+    probes = jnp.asarray(probes, volume.density.dtype)
+    if probes.ndim != 2 or probes.shape[1] != 3 or probes.shape[0] == 0:
+        raise ValueError(f"probes: expected an int or an (P, 3) array; got {probes.shape}")
+    probe_values = exact(probes) if probe_values is None else jnp.asarray(probe_values)
+    if probe_values.shape != (probes.shape[0], bands * bands):
+        raise ValueError(f"probe_values: expected shape {(probes.shape[0], bands * bands)};"
+                         f" got {probe_values.shape}")
+    return probes, probe_values
+
+
+def _initial_points(volume: Volume, initial, count: int, n_basis: int, seed: int):
+    """The initial samples: ``initial`` points from `isosurface_samples` (default
+    ``max(2 * n_basis, count // 4)``, capped at ``count``) or the given array."""
+    if initial is None:
+        initial = min(count, max(2 * n_basis, count // 4))
+    if isinstance(initial, int | np.integer):
+        initial = check_count(initial, "initial")
+        if initial > count:
+            raise ValueError(f"initial={initial}: expected at most count={count}")
+        return isosurface_samples(volume, initial, seed=seed)
+    points = jnp.asarray(initial, volume.density.dtype)
+    if points.ndim != 2 or points.shape[1] != 3 or not 0 < points.shape[0] <= count:
+        raise ValueError(f"initial: expected an int or an (n0 <= count, 3) array;"
+                         f" got shape {points.shape}")
+    return points
+
+
+def _near_worst(volume: Volume, probes, err_i: np.ndarray, m: int, jitter: float, rng):
+    """``m`` new samples, each jittered uniformly by up to ``jitter`` voxels per axis
+    around a probe drawn without replacement with probability ∝ ``err_i`` (Gumbel top-k),
+    clipped to the box."""
+    lo = np.asarray(volume.bbox_min, np.float64)
+    hi = np.asarray(volume.bbox_max, np.float64)
+    vox = (hi - lo) / np.asarray(volume.shape)
+    keys = np.log(np.maximum(err_i, 1e-300)) + rng.gumbel(size=err_i.shape)
+    pick = np.argsort(-keys, kind="stable")[:m]
+    new = np.asarray(probes, np.float64)[pick] + jitter * vox * rng.uniform(-1, 1, (m, 3))
+    return clip_to_box(new, volume)
