@@ -30,9 +30,9 @@ from shfit.fields.poly.gram import (
     factor_batched,
     solve_batched,
 )
-from shfit.fields.poly.local import _OFFS8, _OFFS27, LocalPoly, _smooth_hat_pair
+from shfit.fields.poly.local import _OFFS27, LocalPoly, _smooth_hat_pair
 
-__all__ = ["fit_local", "BORROW_ROUNDS"]
+__all__ = ["fit_local", "BORROW_ROUNDS", "occupied_cells"]
 
 
 @functools.partial(jax.jit, static_argnames=("n_cells", "degree", "basis", "chunk"))
@@ -139,16 +139,72 @@ def _grid_for(lo, hi, cells):
     return dims, extent / dims
 
 
+def _dilate_seeds(seed):
+    """Cells ``(gx, gy, gz)`` bool from seeds ``(gx + 1, gy + 1, gz + 1)``: a seed at
+    ``g0 + 1`` (``g0`` the lowest of the 8 cells around a position, -1..g-1) marks the
+    cells ``g0 + {0, 1}`` on each axis, so cell ``g`` is marked by seeds ``g`` and
+    ``g + 1``."""
+    for axis in range(3):
+        seed = (seed[(slice(None),) * axis + (slice(None, -1),)]
+                | seed[(slice(None),) * axis + (slice(1, None),)])
+    return seed
+
+
 def _mark_cells(pos, lo, h, dims):
     """Grid cells whose weight support (two cells wide, centred on the cell) contains
-    any of ``pos`` ``(p, 3)``: the 8 cells around each position."""
+    any of ``pos`` ``(p, 3)``: the 8 cells around each position (those inside the
+    grid), as seeds on the cell grid dilated by one cell."""
     g0 = np.floor((pos - lo) / h - 0.5).astype(np.int64)
-    gi = (g0[:, None, :] + _OFFS8[None]).reshape(-1, 3)
-    gi = gi[np.all((gi >= 0) & (gi < dims), -1)]
-    mark = np.zeros(tuple(dims), bool)
-    mark[gi[:, 0], gi[:, 1], gi[:, 2]] = True
-    return mark
+    s = g0[np.all((g0 >= -1) & (g0 < dims), -1)] + 1  # a seed marks at least one cell
+    seed = np.zeros(tuple(dims + 1), bool)
+    seed[s[:, 0], s[:, 1], s[:, 2]] = True
+    return _dilate_seeds(seed)
 
+
+def _scatter_any(out, occ, m, axis):
+    """``out[s] |= any(occ[v] for m[v] == s)`` along ``axis``, for a nondecreasing
+    ``m`` (entries outside ``out`` dropped): one `np.logical_or.reduceat` over the runs
+    of equal ``m``."""
+    keep = np.flatnonzero((m >= 0) & (m < out.shape[axis]))  # contiguous: m is monotone
+    if not keep.size:
+        return
+    a, b = keep[0], keep[-1] + 1
+    mm = m[a:b]
+    starts = np.flatnonzero(np.concatenate([[True], mm[1:] != mm[:-1]]))
+    red = np.logical_or.reduceat(occ[(slice(None),) * axis + (slice(a, b),)], starts,
+                                 axis=axis)
+    np.moveaxis(out, axis, 0)[mm[starts]] |= np.moveaxis(red, axis, 0)
+
+
+def occupied_cells(occupancy: Volume, dims) -> np.ndarray:
+    """The cells of a ``dims`` ``(gx, gy, gz)`` grid over ``occupancy``'s box that
+    `fit_local` creates: those whose weight support (two cells wide, centred on the
+    cell) holds a corner of a voxel of positive density. ``(gx, gy, gz)`` bool.
+
+    The same cells as the 8 cells around each of the 8 corners of each occupied
+    voxel, without expanding the voxels: the cell around a corner depends on one
+    coordinate per axis and is nondecreasing in it, so the occupancy is OR-pooled onto
+    the cell seeds one axis at a time (the axes that shrink most first) and the seeds
+    are dilated by one cell (`_dilate_seeds`). Memory: the ``(nx, ny, nz)`` bool
+    occupancy plus pooled slabs no larger than it or the cell grid (at most 3 bytes
+    per voxel when cells are coarser than voxels, `tests/fields/test_memory.py`), where
+    the corner expansion held ``64`` int64 triples per occupied voxel (1.5 kB, twice
+    over)."""
+    dens = np.asarray(occupancy.density)
+    lo = np.asarray(occupancy.bbox_min, np.float64)
+    hi = np.asarray(occupancy.bbox_max, np.float64)
+    dims = np.asarray(dims, int)
+    shape = np.asarray(dens.shape)
+    vs, h = (hi - lo) / shape, (hi - lo) / dims
+    occ = dens > 0
+    for axis in np.argsort((dims + 1) / shape, kind="stable"):
+        c = np.arange(shape[axis] + 1, dtype=np.int64)  # corner coordinates on the axis
+        f = np.floor((c * vs[axis] + lo[axis] - lo[axis]) / h[axis] - 0.5).astype(np.int64)
+        out = np.zeros(occ.shape[:axis] + (dims[axis] + 1,) + occ.shape[axis + 1:], bool)
+        _scatter_any(out, occ, f[:-1] + 1, axis)  # each voxel's lower corner
+        _scatter_any(out, occ, f[1:] + 1, axis)  # and its upper corner
+        occ = out
+    return _dilate_seeds(occ)
 
 
 def _band_groups(degree, degrees, R, value_shape):
@@ -202,11 +258,7 @@ def _active_cells(fn, pts_np, occupancy, cells):
     lo, hi = _grid_box(occupancy, pts_np)
     dims, h = _grid_for(lo, hi, cells)
     if occupancy is not None:
-        dens = np.asarray(occupancy.density)
-        vs = (hi - lo) / np.asarray(dens.shape)
-        occ = np.argwhere(dens > 0)
-        corners = ((occ[:, None, :] + _OFFS8[None]) * vs + lo).reshape(-1, 3)
-        mark = _mark_cells(corners, lo, h, dims)
+        mark = occupied_cells(occupancy, dims)
     else:
         mark = _mark_cells(pts_np, lo, h, dims)
     index_np = np.full(tuple(dims), -1, np.int32)
