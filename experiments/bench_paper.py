@@ -87,7 +87,8 @@ compile-bound: its wall time is in the JSON (``wall_s``, per scene too) beside t
 
 Ratios. Each row gets ratios to the config's dense grid (``[dense] resolution``): storage
 (dense / row), precompute (dense naive / row and dense sweep / row) and render
-(dense / row). *At equal image error*, over dense grids from 5 nodes on the long axis up
+(dense / row). *At equal image error* (`_fronts.storage_front_matches`: the storage-front
+rule; the targets in `experiments._targets`), over dense grids from 5 nodes on the long axis up
 (so that every fit is bracketed):
 
 - the headline, ``dense_matching_fit[].interp``: for each fitted field, the dense grid
@@ -120,57 +121,49 @@ import json
 import time
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
-from shfit.app.config import config_from_dict, config_to_dict, load_config
-from shfit.app.run import fit_model
+from shfit.app.config import load_config
+from shfit.app.models import field_degree
 from shfit.core import metrics as metrics
-from shfit.core.sh import sphere_rule
-from shfit.fields.dense import dense_field, dense_grid_sweep, grid_points
-from shfit.fields.tucker import grid_shape
+from shfit.fields.dense import dense_field
 from shfit.render import image as render
 from shfit.sampling import density_samples
-from shfit.transport.visibility import count_lookups, transfer_at
+from shfit.transport.visibility import transfer_at
 
-from ._common import (
-    FIELD_TARGETS,
-    REPEATS,
-    RESULTS,
-    TARGETS,
-    TUCKER_DTYPE,
+from ._fits import FitInputs, fit_config, fit_timed, grid_res, naive_dense_time, with_sections
+from ._fronts import FIELD_TARGETS, TARGETS, _flip, storage_front_matches
+from ._harness import (
     TUCKER_GRID,
     TUCKER_GRID_QUICK,
     TUCKER_RANKS,
     TUCKER_RANKS_QUICK,
     TUCKER_SAMPLE_GRID,
     TUCKER_SAMPLE_GRID_QUICK,
-    WDAS,
     BenchScene,
-    dense_front_at,
     exact_images,
-    finish_facts,
-    fmt_bytes,
-    fnum,
-    front_panel,
     image_error,
-    interleaved,
-    log,
-    machine_facts,
-    ratio,
     reference_at,
+)
+from ._machine import finish_facts, machine_facts
+from ._paper_md import PAPER, markdown
+from ._plots import front_panel
+from ._results import (
+    RESULTS,
+    WDAS,
+    fmt_bytes,
+    log,
+    ratio,
     results_path,
     save_figure,
-    timed,
     write_json,
     write_text,
 )
+from ._targets import paper_field_targets, paper_targets, paper_weight_pairs
+from ._timing import REPEATS, interleaved, timed
 
 ROOT = RESULTS.parents[1]
 
-#: The paper's figures (Bin Zafar et al. 2006): dense 30 MB -> fitted 28 kB, precompute
-#: 47 min -> 55 s, render 4x faster than trilinear lookups in the dense grid.
-PAPER = dict(storage_ratio=30e6 / 28e3, precompute_ratio=47 * 60 / 55, render_ratio=4.0)
 #: The paper's sample placement (on and around the isosurface), run at every count.
 PAPER_PLACEMENT = "isosurface"
 #: The other placements measured per model at the probe count; the best of them and the
@@ -203,30 +196,6 @@ SIZES = dict(paper=256, wdas=256, smoke=256)
 SIZE_QUICK = 24
 
 
-def naive_dense_time(sc: BenchScene, res, sample: int, seed: int = 5,
-                     repeats: int = REPEATS):
-    """Time of the naive build (`transfer_at` at every node) on ``sample`` random nodes,
-    extrapolated to all nodes by the lookup count: ``(seconds, compile_s, detail)``."""
-    v = sc.volume
-    g = np.asarray(grid_points(v, res)).reshape(-1, 3)
-    dirs, _ = sphere_rule(sc.cfg.visibility.directions)
-    sub = g[np.random.default_rng(seed).choice(len(g), min(sample, len(g)), replace=False)]
-    sub = jnp.asarray(sub, v.density.dtype)
-    t = timed(lambda: transfer_at(v, sub, sc.bands, **sc.tkw), repeats)
-    run_s = t.median_s
-    l_all = count_lookups(v, g, dirs, step=sc.vstep)
-    l_sub = count_lookups(v, sub, dirs, step=sc.vstep)
-    return run_s * l_all / l_sub, t.compile_s, dict(
-        timed_nodes=int(sub.shape[0]), nodes=int(len(g)), lookups=int(l_all),
-        timed_lookups=int(l_sub), timed_s=run_s, timed_min_s=t.min_s, timed_max_s=t.max_s,
-        node_ratio=len(g) / sub.shape[0], lookup_ratio=l_all / l_sub)
-
-
-def grid_res(volume, longest: int) -> tuple[int, int, int]:
-    shape = np.asarray(volume.shape, float)
-    return tuple(max(2, int(round(s * longest / shape.max()))) for s in shape)
-
-
 # --------------------------------------------------------------------------------------
 # One scene
 
@@ -240,82 +209,87 @@ def fit_name(model: str, n, strategy: str | None, weights: str, rank=None) -> st
             + ("" if weights == "none" else f"+{weights}"))
 
 
-def bench_scene(sc: BenchScene, a) -> dict:
-    t_scene = time.perf_counter()
-    v = sc.volume
-    log(f"\n== {sc.name}: shape {v.shape}, occupied {v.occupied_fraction():.3f}, "
-        f"{a.size}^2 for every time and error")
-    rows: dict[str, dict] = {}
-    err_img: dict[str, np.ndarray] = {}
+class PaperScene:
+    """One scene's measurements: its rows by name, the images scored (``err_img``) and
+    the fields whose renders are timed at the end (``renders``). Every render's first
+    call (the compile) is made as its field is built, and its image is the one scored:
+    the error is of the very image that is timed."""
 
-    probes = density_samples(v, a.probes, seed=1)
-    probe_t = transfer_at(v, probes, sc.bands, **sc.tkw)
+    def __init__(self, sc: BenchScene, a):
+        self.sc, self.a = sc, a
+        self.rows: dict[str, dict] = {}
+        self.err_img: dict[str, np.ndarray] = {}
+        self.renders: dict[str, object] = {}
+        self.render_compile: dict[str, float] = {}
+        self.inputs = FitInputs(sc)
+        self.probes = density_samples(sc.volume, a.probes, seed=1)
+        self.probe_t = transfer_at(sc.volume, self.probes, sc.bands, **sc.tkw)
 
-    def ferr(field):
-        return float(metrics.field_rel_rms(field.eval(probes), probe_t))
+    def ferr(self, field) -> float:
+        return float(metrics.field_rel_rms(field.eval(self.probes), self.probe_t))
 
-    # Every render is timed at the end, interleaved with the bare march (renders[name]);
-    # its first call (the compile) is made as each field is built, and its image is the
-    # one scored: the error is of the very image that is timed.
-    renders: dict[str, object] = {}
-    render_compile: dict[str, float] = {}
-
-    def image_of(name, field):
-        t = timed(lambda: render.render_image(v, field, sc.light_sh, sc.cam,
+    def image_of(self, name, field):
+        sc = self.sc
+        t = timed(lambda: render.render_image(sc.volume, field, sc.light_sh, sc.cam,
                                               background=sc.env, **sc.rkw), repeats=0)
-        renders[name] = field
-        render_compile[name] = t.compile_s
-        err_img[name] = np.asarray(t.result)
+        self.renders[name] = field
+        self.render_compile[name] = t.compile_s
+        self.err_img[name] = np.asarray(t.result)
 
-    rows["bare_march"] = dict(kind="floor", storage_bytes=None, precompute_s=None)
+    def floors(self):
+        """The bare march (timed with the renders), the reference and exact SH."""
+        sc, rows, a = self.sc, self.rows, self.a
+        v = sc.volume
+        rows["bare_march"] = dict(kind="floor", storage_bytes=None, precompute_s=None)
+        t = reference_at(sc)
+        r, c = t.median_s, t.compile_s
+        self.err_img["reference"] = np.asarray(t.result)
+        density_bytes = int(v.density.size * v.density.dtype.itemsize)
+        rows["reference"] = dict(kind="reference", storage_bytes=density_bytes,
+                                 precompute_s=0.0, render_s_once=r, compile_s=c,
+                                 field_rel_rms=None)
+        log(f"reference at {a.size}^2: {r:.1f} s (compile {c:.1f})")
+        t = exact_images(sc)
+        ti, r, c = t.result, t.median_s, t.compile_s
+        del t
+        self.err_img["exact_sh"] = np.asarray(render.relight(ti, sc.light_sh,
+                                                             background=sc.env))
+        rows["exact_sh"] = dict(kind="exact_sh", storage_bytes=density_bytes,
+                                precompute_s=0.0, render_s_once=r, compile_s=c,
+                                field_rel_rms=0.0, samples=ti.samples)
+        log(f"exact_sh at {a.size}^2: {r:.1f} s (compile {c:.1f})")
 
-    t = reference_at(sc)
-    r, c = t.median_s, t.compile_s
-    err_img["reference"] = np.asarray(t.result)
-    density_bytes = int(v.density.size * v.density.dtype.itemsize)
-    rows["reference"] = dict(kind="reference", storage_bytes=density_bytes, precompute_s=0.0,
-                             render_s_once=r, compile_s=c, field_rel_rms=None)
-    log(f"reference at {a.size}^2: {r:.1f} s (compile {c:.1f})")
-
-    t = exact_images(sc)
-    ti, r, c = t.result, t.median_s, t.compile_s
-    del t
-    err_img["exact_sh"] = np.asarray(render.relight(ti, sc.light_sh, background=sc.env))
-    rows["exact_sh"] = dict(kind="exact_sh", storage_bytes=density_bytes, precompute_s=0.0,
-                            render_s_once=r, compile_s=c, field_rel_rms=0.0,
-                            samples=ti.samples)
-    log(f"exact_sh at {a.size}^2: {r:.1f} s (compile {c:.1f})")
-
-    # Dense grids.
-    for R in a.dense:
+    def dense(self, R):
+        """The swept grid with ``R`` nodes on the long axis and the naive build beside
+        it (extrapolated from a node subset above ``a.naive_max_nodes``)."""
+        sc, rows, a = self.sc, self.rows, self.a
+        v = sc.volume
         res = grid_res(v, R)
-        t = timed(lambda res=res: dense_field(v, res, sc.bands, method="sweep", **sc.tkw),
-                  repeats=0)
+        t = timed(lambda: dense_field(v, res, sc.bands, method="sweep", **sc.tkw), repeats=0)
         field, pre, pre_c = t.result, t.median_s, t.compile_s
         name = f"dense_sweep@{R}"
-        image_of(name, field)
+        self.image_of(name, field)
         rows[name] = dict(kind="dense", build="sweep", longest=R, resolution=list(res),
                           storage_bytes=int(field.storage_bytes), precompute_s=pre,
-                          precompute_compile_s=pre_c, field_rel_rms=ferr(field),
+                          precompute_compile_s=pre_c, field_rel_rms=self.ferr(field),
                           extrapolated=False)
         log(f"{name} {res}: build {pre:.2f} s (compile {pre_c:.1f}), "
             f"field {rows[name]['field_rel_rms']:.4f}")
         nname = f"dense_naive@{R}"
-        nodes = int(np.prod(res))
-        if nodes <= a.naive_max_nodes:
-            t = timed(lambda res=res: dense_field(v, res, sc.bands, method="naive",
-                                                  **sc.tkw), repeats=0)
+        if int(np.prod(res)) <= a.naive_max_nodes:
+            t = timed(lambda: dense_field(v, res, sc.bands, method="naive", **sc.tkw),
+                      repeats=0)
             nf, npre, npre_c = t.result, t.median_s, t.compile_s
-            image_of(nname, nf)
-            diff = float(metrics.field_rel_rms(nf.eval(probes), field.eval(probes)))
+            self.image_of(nname, nf)
+            diff = float(metrics.field_rel_rms(nf.eval(self.probes), field.eval(self.probes)))
             rows[nname] = dict(kind="dense", build="naive", longest=R, resolution=list(res),
                                storage_bytes=int(nf.storage_bytes), precompute_s=npre,
-                               precompute_compile_s=npre_c, field_rel_rms=ferr(nf),
+                               precompute_compile_s=npre_c, field_rel_rms=self.ferr(nf),
                                extrapolated=False, naive_vs_sweep_rel_rms=diff)
         else:
             npre, npre_c, detail = naive_dense_time(sc, res, a.naive_sample,
                                                     repeats=a.repeats)
-            err_img[nname] = err_img[name]
+            self.err_img[nname] = self.err_img[name]
             rows[nname] = dict(kind="dense", build="naive", longest=R, resolution=list(res),
                                storage_bytes=int(field.storage_bytes), precompute_s=npre,
                                precompute_compile_s=npre_c, render_of=name,
@@ -326,162 +300,153 @@ def bench_scene(sc: BenchScene, a) -> dict:
         log(f"{nname}: build {npre:.1f} s"
             + (" (extrapolated)" if rows[nname]["extrapolated"] else ""))
 
-    # Fitted fields: the paper's placement (isosurface) at every count, each model; the
-    # placements of `a.placements` at the probe count; the best placement per model at
-    # every count; each of those unweighted and with `a.weights` (the pairs).
-    samples: dict[tuple[str, int], tuple] = {}
-
-    def sample_set(strategy, n):
-        if (strategy, n) not in samples:
-            def run(n=n, strategy=strategy):
-                pts = sc.samples(n, strategy=strategy)
-                pts = getattr(pts, "points", pts)  # adaptive placement returns a result
-                return pts, transfer_at(v, pts, sc.bands, **sc.tkw)
-
-            t = timed(run, repeats=0)
-            samples[strategy, n] = (*t.result, t.median_s, t.compile_s)
-        return samples[strategy, n]
-
-    tucker_grid: dict = {}
-
-    def swept_grid():
-        """The SH grid Tucker factorises (`a.tucker_grid` nodes on the long axis), swept
-        once and timed: ``(grid, seconds, compile_s)``, counted in each Tucker field's
-        precompute."""
-        if not tucker_grid:
-            res = grid_shape(v.bbox_min, v.bbox_max, a.tucker_grid)
-            t = timed(lambda: dense_grid_sweep(v, res, sc.bands, **sc.tkw), repeats=0)
-            tucker_grid.update(grid=t.result, s=t.median_s, c=t.compile_s, res=list(res))
-            log(f"tucker grid {res}: swept in {t.median_s:.2f} s (compile {t.compile_s:.1f})")
-        return tucker_grid["grid"], tucker_grid["s"], tucker_grid["c"]
-
-    def fitted(model, n, strategy, weights, rank=None):
-        """Fit, render (its first call: the image scored) and record one field. A
-        weighted fit (``weights`` not ``"none"``) takes the light's channel weights too
-        (``[fit] channel_weights = "light"``: it changes the octree's refinement and the
-        Tucker fields only; the per-channel fits of the others do not depend on it)."""
+    def fitted(self, model, n, strategy, weights, rank=None) -> str:
+        """Fit, render (its first call: the image scored) and record one field (a
+        weighted one with the light's channel weights too, `_fits.fit_config`)."""
+        sc, a = self.sc, self.a
         name = fit_name(model, n, strategy, weights, rank)
-        if name in rows:
+        if name in self.rows:
             return name
-        fitc = dict(weights=weights,
-                    channel_weights="uniform" if weights == "none" else "light")
-        if model in ("tucker", "tucker_samples"):
-            fitc.update(rank=list(rank), storage_dtype=TUCKER_DTYPE,
-                        grid_resolution=a.tucker_grid if model == "tucker"
-                        else a.tucker_sample_grid)
-        cfg = _with_fit(sc.cfg, **fitc)
+        cfg = fit_config(sc.cfg, model, weights, rank=rank,
+                         grid_nodes=a.tucker_grid if model == "tucker"
+                         else a.tucker_sample_grid)
         if model == "tucker":  # from the swept grid: no samples
-            grid, s_s, s_c = swept_grid()
+            grid, s_s, s_c, res = self.inputs.swept_grid(a.tucker_grid, verbose=True)
             pts = vals = None
+            inputs = {"grid_s": s_s, "grid": res}
         else:
             grid = None
-            pts, vals, s_s, s_c = sample_set(strategy, n)
-        t = timed(lambda: fit_model(model, cfg, pts, vals, v, camera=sc.cam,
-                                    light_sh=sc.light_sh, grid=grid), repeats=0)
+            pts, vals, s_s, s_c = self.inputs.samples(n, strategy)
+            inputs = {"sampling_s": s_s}
+        t = fit_timed(sc, model, cfg, pts, vals, sc.light_sh, grid=grid)
         field, f_s, f_c = t.result, t.median_s, t.compile_s
-        image_of(name, field)
+        self.image_of(name, field)
         cond = getattr(field, "cond", None)
-        rows[name] = dict(kind="fitted", model=model,
-                          samples=None if model == "tucker" else int(n), strategy=strategy,
-                          weights=weights, twin=fit_name(model, n, strategy, "none", rank),
-                          degree={"global": cfg.fit.degree, "local": cfg.fit.local_degree,
-                                  "octree": cfg.fit.local_degree,
-                                  "mls": cfg.fit.mls_degree}.get(model),
-                          rank=None if rank is None else list(rank),
-                          grid_nodes=cfg.fit.grid_resolution if rank is not None else None,
-                          storage_dtype=cfg.fit.storage_dtype,
-                          storage_bytes=int(field.storage_bytes),
-                          precompute_s=s_s + f_s, fit_s=f_s,
-                          **({"grid_s": s_s, "grid": tucker_grid["res"]} if model == "tucker"
-                             else {"sampling_s": s_s}),
-                          precompute_compile_s=s_c + f_c, field_rel_rms=ferr(field),
-                          cond=None if cond is None else float(np.max(np.asarray(cond))))
+        self.rows[name] = row = dict(
+            kind="fitted", model=model, samples=None if model == "tucker" else int(n),
+            strategy=strategy, weights=weights,
+            twin=fit_name(model, n, strategy, "none", rank), degree=field_degree(model, cfg),
+            rank=None if rank is None else list(rank),
+            grid_nodes=cfg.fit.grid_resolution if rank is not None else None,
+            storage_dtype=cfg.fit.storage_dtype, storage_bytes=int(field.storage_bytes),
+            precompute_s=s_s + f_s, fit_s=f_s, **inputs, precompute_compile_s=s_c + f_c,
+            field_rel_rms=self.ferr(field),
+            cond=None if cond is None else float(np.max(np.asarray(cond))))
         if hasattr(field, "n_cells"):  # the octree's leaves
-            rows[name]["cells"] = int(field.n_cells)
+            row["cells"] = int(field.n_cells)
         # FLIP now (for the best placement); the row's full image error comes at the end.
-        rows[name]["image"] = image_error(err_img[name], err_img["reference"])
+        row["image"] = image_error(self.err_img[name], self.err_img["reference"])
         log(f"{name}: {fmt_bytes(field.storage_bytes)}, precompute {s_s + f_s:.2f} s, "
-            f"field {rows[name]['field_rel_rms']:.4f}, FLIP {_flip(rows[name]):.4f}")
+            f"field {row['field_rel_rms']:.4f}, FLIP {_flip(row):.4f}")
         return name
 
-    def counts_of(model):
-        return a.mls_counts if model == "mls" else a.counts
+    def counts_of(self, model):
+        return self.a.mls_counts if model == "mls" else self.a.counts
 
-    ladder = [m for m in a.models if m in LADDER_MODELS]
-    for model in ladder:
-        for n in counts_of(model):
-            fitted(model, n, PAPER_PLACEMENT, "none")
-    placement = {}
-    for model in ladder:
-        n = a.placement_count if a.placement_count in counts_of(model) else \
-            counts_of(model)[0]
-        cand = {PAPER_PLACEMENT: fit_name(model, n, PAPER_PLACEMENT, "none")}
-        for strategy in a.placements:
-            cand[strategy] = fitted(model, n, strategy, "none")
-        best = min(cand, key=lambda k: _flip(rows[cand[k]]))
-        placement[model] = dict(count=n, flip={k: _flip(rows[c]) for k, c in cand.items()},
-                                best=best)
-        log(f"{model}: best placement at {n} samples: {best} ("
-            + ", ".join(f"{k} {f:.4f}" for k, f in placement[model]["flip"].items()) + ")")
-        for m in counts_of(model):
-            fitted(model, m, best, "none")
-    for model in ladder:
-        for strategy in dict.fromkeys((PAPER_PLACEMENT, placement[model]["best"])):
-            for n in counts_of(model):
-                if n in a.weight_counts:
-                    for w in a.weights:
-                        fitted(model, n, strategy, w)
-    # Issue 11's fields at the probe count, each unweighted and with each of `a.weights`:
-    # the octree (the local model's cells refined by the held-out weighted residual) and
-    # Tucker fitted straight from the samples, both at the local model's best placement;
-    # Tucker factorised from the swept grid (`swept_grid`, its sweep in the precompute)
-    # at each of `a.tucker_ranks`, stored in float16 as the Tucker samples' field.
-    local_best = placement.get("local", {}).get("best", PLACEMENTS[0])
-    for w in a.weights:
-        if "octree" in a.models:
-            fitted("octree", a.placement_count, local_best, w)
-        if "tucker_samples" in a.models:
-            fitted("tucker_samples", a.placement_count, local_best, w,
-                   rank=a.tucker_ranks[-1])
-        if "tucker" in a.models:
-            for rank in a.tucker_ranks:
-                fitted("tucker", None, None, w, rank=rank)
+    def fits(self) -> dict:
+        """The fitted fields: the paper's placement (isosurface) at every count, each
+        model; the placements of ``a.placements`` at the probe count; the best placement
+        per model at every count; each of those unweighted and with ``a.weights`` (the
+        pairs); then issue 11's fields (`issue11_fits`). Returns the placement per model."""
+        a, fitted = self.a, self.fitted
+        ladder = [m for m in a.models if m in LADDER_MODELS]
+        for model in ladder:
+            for n in self.counts_of(model):
+                fitted(model, n, PAPER_PLACEMENT, "none")
+        placement = {}
+        for model in ladder:
+            counts = self.counts_of(model)
+            n = a.placement_count if a.placement_count in counts else counts[0]
+            cand = {PAPER_PLACEMENT: fit_name(model, n, PAPER_PLACEMENT, "none")}
+            for strategy in a.placements:
+                cand[strategy] = fitted(model, n, strategy, "none")
+            best = min(cand, key=lambda k: _flip(self.rows[cand[k]]))
+            placement[model] = dict(count=n, flip={k: _flip(self.rows[c])
+                                                   for k, c in cand.items()}, best=best)
+            log(f"{model}: best placement at {n} samples: {best} ("
+                + ", ".join(f"{k} {f:.4f}" for k, f in placement[model]["flip"].items())
+                + ")")
+            for m in counts:
+                fitted(model, m, best, "none")
+        for model in ladder:
+            for strategy in dict.fromkeys((PAPER_PLACEMENT, placement[model]["best"])):
+                for n in self.counts_of(model):
+                    if n in a.weight_counts:
+                        for w in a.weights:
+                            fitted(model, n, strategy, w)
+        self.issue11_fits(placement.get("local", {}).get("best", PLACEMENTS[0]))
+        return placement
 
-    # Renders: every field and the bare march, their repeats interleaved (a burst of
-    # load on the shared machine hits all of them), at the size the errors are measured.
-    fns = {"bare_march": lambda: render.bare_march(v, sc.cam, **sc.rkw)}
-    for name, field in renders.items():
-        fns[name] = (lambda f=field: render.render_image(v, f, sc.light_sh, sc.cam,
-                                                         background=sc.env, **sc.rkw))
-    log(f"timing {len(fns)} renders interleaved ({a.repeats} rounds)...")
-    times = interleaved(fns, a.repeats)
-    for name, t in times.items():
-        rows[name].update(t.record("render_s"))
-        if name in render_compile:  # compiled when the field was built
-            rows[name]["compile_s"] = render_compile[name]
-    for r in rows.values():
-        if r.get("render_of"):
-            r.update({k: rows[r["render_of"]][k] for k in
-                      ("render_s", "render_min_s", "render_max_s", "repeats")})
-    log("renders: " + ", ".join(f"{k} {t.median_s:.3f} s" for k, t in times.items()))
+    def issue11_fits(self, local_best: str):
+        """Issue 11's fields at the probe count, each unweighted and with each of
+        ``a.weights``: the octree (the local model's cells refined by the held-out
+        weighted residual) and Tucker fitted straight from the samples, both at the local
+        model's best placement; Tucker factorised from the swept grid (its sweep in the
+        precompute) at each of ``a.tucker_ranks``, stored in float16 as the Tucker
+        samples' field."""
+        a = self.a
+        for w in a.weights:
+            if "octree" in a.models:
+                self.fitted("octree", a.placement_count, local_best, w)
+            if "tucker_samples" in a.models:
+                self.fitted("tucker_samples", a.placement_count, local_best, w,
+                            rank=a.tucker_ranks[-1])
+            if "tucker" in a.models:
+                for rank in a.tucker_ranks:
+                    self.fitted("tucker", None, None, w, rank=rank)
 
-    ref = err_img["reference"]
-    for name, img in err_img.items():
-        if name != "reference" and "image" not in rows[name]:
-            rows[name]["image"] = image_error(img, ref)
+    def time_renders(self):
+        """Every field's render and the bare march's, their repeats interleaved (a burst
+        of load on the shared machine hits all of them), at the size the errors are
+        measured; then every image's error against the reference."""
+        sc, rows = self.sc, self.rows
+        v = sc.volume
+        fns = {"bare_march": lambda: render.bare_march(v, sc.cam, **sc.rkw)}
+        for name, field in self.renders.items():
+            fns[name] = (lambda f=field: render.render_image(v, f, sc.light_sh, sc.cam,
+                                                             background=sc.env, **sc.rkw))
+        log(f"timing {len(fns)} renders interleaved ({self.a.repeats} rounds)...")
+        times = interleaved(fns, self.a.repeats)
+        for name, t in times.items():
+            rows[name].update(t.record("render_s"))
+            if name in self.render_compile:  # compiled when the field was built
+                rows[name]["compile_s"] = self.render_compile[name]
+        for r in rows.values():
+            if r.get("render_of"):
+                r.update({k: rows[r["render_of"]][k] for k in
+                          ("render_s", "render_min_s", "render_max_s", "repeats")})
+        log("renders: " + ", ".join(f"{k} {t.median_s:.3f} s" for k, t in times.items()))
+        ref = self.err_img["reference"]
+        for name, img in self.err_img.items():
+            if name != "reference" and "image" not in rows[name]:
+                rows[name]["image"] = image_error(img, ref)
+
+
+def bench_scene(sc: BenchScene, a) -> dict:
+    """One scene, measured: the floors, the dense grids, the fits, the renders timed;
+    its ratios, equal-FLIP matches (`_fronts.storage_front_matches`), weighted pairs and
+    targets (`experiments._targets`)."""
+    t_scene = time.perf_counter()
+    v = sc.volume
+    log(f"\n== {sc.name}: shape {v.shape}, occupied {v.occupied_fraction():.3f}, "
+        f"{a.size}^2 for every time and error")
+    s = PaperScene(sc, a)
+    s.floors()
+    for R in a.dense:
+        s.dense(R)
+    placement = s.fits()
+    s.time_renders()
+    rows = s.rows
     base = a.dense_baseline if a.dense_baseline in a.dense else a.dense[-1]
     add_ratios(rows, base)
-    eq = equal_flip_matches(rows)
+    eq = storage_front_matches(rows)
+    grid = s.inputs.grids.get((a.tucker_grid, sc.bands))
     return dict(scene=sc.facts(), dense_baseline=base, rows=rows,
                 timed_size=a.size, error_size=a.size, equal_error=eq,
-                placement=placement, weight_pairs=weight_pairs(rows, eq),
-                targets=targets(rows, eq), field_targets=field_targets(rows, eq),
-                tucker_grid=tucker_grid.get("res"),
+                placement=placement, weight_pairs=paper_weight_pairs(rows, eq),
+                targets=paper_targets(rows, eq), field_targets=paper_field_targets(rows, eq),
+                tucker_grid=None if grid is None else grid[3],
                 wall_s=time.perf_counter() - t_scene)
-
-
-# --------------------------------------------------------------------------------------
-# Ratios, equal error, targets
 
 
 def add_ratios(rows, base_R):
@@ -494,92 +459,8 @@ def add_ratios(rows, base_R):
         r["render_ratio"] = ratio(d_s.get("render_s"), r.get("render_s"))
         r["render_vs_bare"] = ratio(r.get("render_s"), bare)
 
-
-def _flip(r):
-    return r.get("image", {}).get("flip")
-
-
-def equal_flip_matches(rows) -> dict:
-    """The equal-FLIP matches of one scene's rows: discrete (``fit_matching_dense``,
-    ``dense_matching_fit``: over the configurations run) and, the headline, each fit on
-    the dense front (`dense_front_at`, ``interp``); the JSON's ``equal_error``."""
-    fits = {k: r for k, r in rows.items() if r["kind"] == "fitted" and _flip(r) is not None}
-    sweeps = {k: r for k, r in rows.items() if r["kind"] == "dense" and r["build"] == "sweep"}
-    out = dict(definition="FLIP at the error size against the reference; "
-                          "fit_matching_dense: smallest-storage fitted field with FLIP <= "
-                          "the grid's; dense_matching_fit: smallest dense grid with FLIP <= "
-                          "the fit's (discrete: over the configurations run); interp: the "
-                          "dense front (grids by storage, each with a lower FLIP than every "
-                          "smaller one) interpolated log-log in FLIP to the fit's FLIP, "
-                          "the headline",
-               fit_matching_dense=[], dense_matching_fit=[])
-    best_fit = min(fits, key=lambda k: _flip(fits[k])) if fits else None
-    for dk, d in sorted(sweeps.items(), key=lambda kv: kv[1]["longest"]):
-        naive = rows[f"dense_naive@{d['longest']}"]
-        ok = [k for k, f in fits.items() if _flip(f) <= _flip(d)]
-        e = dict(dense=dk, dense_flip=_flip(d), dense_storage_bytes=d["storage_bytes"])
-        if ok:
-            k = min(ok, key=lambda k: (fits[k]["storage_bytes"], fits[k]["precompute_s"]))
-            f = fits[k]
-            kp = min(ok, key=lambda k: fits[k]["precompute_s"])
-            e.update(fit=k, fit_flip=_flip(f), fit_storage_bytes=f["storage_bytes"],
-                     storage_ratio=ratio(d["storage_bytes"], f["storage_bytes"]),
-                     fastest_fit=kp,
-                     precompute_ratio_naive=ratio(naive["precompute_s"],
-                                                  fits[kp]["precompute_s"]),
-                     precompute_ratio_sweep=ratio(d["precompute_s"], fits[kp]["precompute_s"]),
-                     naive_extrapolated=naive["extrapolated"],
-                     render_ratio=ratio(d["render_s"], f["render_s"]))
-        else:
-            e.update(fit=None, best_fit=best_fit,
-                     best_fit_flip=_flip(fits[best_fit]) if best_fit else None)
-        out["fit_matching_dense"].append(e)
-    for fk, f in fits.items():
-        ok = [k for k, d in sweeps.items() if _flip(d) <= _flip(f)]
-        e = dict(fit=fk, fit_flip=_flip(f))
-        if ok:
-            k = min(ok, key=lambda k: sweeps[k]["storage_bytes"])
-            d = sweeps[k]
-            naive = rows[f"dense_naive@{d['longest']}"]
-            e.update(dense=k, dense_flip=_flip(d),
-                     storage_ratio=ratio(d["storage_bytes"], f["storage_bytes"]),
-                     precompute_ratio_naive=ratio(naive["precompute_s"], f["precompute_s"]),
-                     precompute_ratio_sweep=ratio(d["precompute_s"], f["precompute_s"]),
-                     naive_extrapolated=naive["extrapolated"],
-                     render_ratio=ratio(d["render_s"], f["render_s"]))
-        else:
-            e.update(dense=None, note="no dense grid run reaches this FLIP")
-        e["interp"] = dense_front_at(rows, sweeps, _flip(f))
-        if e["interp"].get("storage_bytes") is not None:
-            ip = e["interp"]
-            e.update(storage_ratio_interp=ratio(ip["storage_bytes"], f["storage_bytes"]),
-                     precompute_ratio_naive_interp=ratio(ip["naive_s"], f["precompute_s"]),
-                     precompute_ratio_sweep_interp=ratio(ip["sweep_s"], f["precompute_s"]),
-                     render_ratio_interp=ratio(ip["render_s"], f.get("render_s")))
-        out["dense_matching_fit"].append(e)
-    return out
-
-
-def weight_pairs(rows, eq) -> list[dict]:
-    """Each weighted fit beside its unweighted twin (same model, count, placement): FLIP,
-    field rel RMS, precompute and the interpolated equal-FLIP storage ratio of both."""
-    interp = {e["fit"]: e.get("storage_ratio_interp") for e in eq["dense_matching_fit"]}
-    out = []
-    for k, r in rows.items():
-        if r["kind"] != "fitted" or r.get("weights", "none") == "none":
-            continue
-        twin = r["twin"]
-        u = rows.get(twin)
-        if u is None:
-            continue
-        out.append(dict(model=r["model"], samples=r["samples"], strategy=r["strategy"],
-                        weights=r["weights"], unweighted=twin, weighted=k,
-                        flip=[_flip(u), _flip(r)],
-                        field_rel_rms=[u.get("field_rel_rms"), r.get("field_rel_rms")],
-                        precompute_s=[u.get("precompute_s"), r.get("precompute_s")],
-                        storage_ratio_interp=[interp.get(twin), interp.get(k)],
-                        flip_ratio=ratio(_flip(r), _flip(u))))
-    return out
+# --------------------------------------------------------------------------------------
+# Plot and Markdown
 
 
 def front_plots(res: dict, path: Path) -> list[str]:
@@ -618,296 +499,6 @@ def front_plots(res: dict, path: Path) -> list[str]:
     return [path.name]
 
 
-def targets(rows, eq) -> list[dict]:
-    """Each issue-7 target as a measured ratio (and whether it is reached)."""
-    out = []
-    exact_flip = _flip(rows["exact_sh"])
-    fits = {k: r for k, r in rows.items() if r["kind"] == "fitted"}
-    # Storage / precompute at equal error: the best over the definitions and grids.
-    both = [e for e in eq["fit_matching_dense"] if e.get("fit")] + \
-        [e for e in eq["dense_matching_fit"] if e.get("dense")]
-
-    def best(key):
-        vals = [(e[key], e) for e in both if e.get(key) is not None]
-        return max(vals, key=lambda t: t[0]) if vals else (None, None)
-
-    # The headline is the dense front interpolated to each fit's FLIP (the best fit for
-    # the ratio); the best discrete match, over both definitions, goes beside it. A
-    # target is reached only by the interpolated figure.
-    for key, tkey, short, what in (
-            ("storage_ratio", "storage_ratio", "storage",
-             "storage: dense / fitted at equal FLIP"),
-            ("precompute_ratio_naive", "precompute_vs_naive", "precompute_naive",
-             "precompute: naive dense / fitted at equal FLIP"),
-            ("precompute_ratio_sweep", "precompute_vs_sweep", "precompute_sweep",
-             "precompute: swept (best) dense / fitted at equal FLIP")):
-        v, e = best(key + "_interp")
-        dv, de = best(key)
-        out.append(dict(key=short, target=what + " (dense front interpolated log-log)",
-                        want=f">= {TARGETS[tkey]:g}x", measured=v,
-                        reached=None if v is None else bool(v >= TARGETS[tkey]),
-                        pair=None if e is None else
-                        f"{e['fit']} vs {' / '.join(e['interp']['between'])}",
-                        discrete=dv, discrete_pair=None if de is None else
-                        f"{de.get('fit')} vs {de.get('dense')}"))
-    # Render: fastest fitted vs the baseline dense grid; vs bare march.
-    if fits:
-        k = min(fits, key=lambda k: fits[k]["render_s"])
-        out.append(dict(key="render_dense",
-                        target="render: dense trilinear / fitted (baseline grid)",
-                        want=f">= {TARGETS['render_vs_dense']:g}x",
-                        measured=fits[k]["render_ratio"], pair=k,
-                        reached=bool(fits[k]["render_ratio"] >= TARGETS["render_vs_dense"])))
-        out.append(dict(key="render_bare", target="render: fitted / bare march", pair=k,
-                        want=f"<= {TARGETS['render_vs_bare_max']:g}x",
-                        measured=fits[k]["render_vs_bare"],
-                        reached=bool(fits[k]["render_vs_bare"]
-                                     <= TARGETS["render_vs_bare_max"])))
-        kf = min(fits, key=lambda k: _flip(fits[k]))
-        v = ratio(_flip(fits[kf]), exact_flip)
-        out.append(dict(key="flip_exact",
-                        target="image error: best fitted FLIP / exact-SH FLIP", pair=kf,
-                        want=f"<= {TARGETS['flip_vs_exact_max']:g}x", measured=v,
-                        reached=None if v is None else bool(v <= TARGETS["flip_vs_exact_max"])))
-    return out
-
-
-def field_targets(rows, eq) -> list[dict]:
-    """Issue 11's targets (`FIELD_TARGETS`) from this scene's rows: a field at FLIP <=
-    ``flip_at``; the largest storage ratio at equal FLIP (the dense front interpolated)
-    among the fields at that FLIP (among all the front brackets when none is), a field
-    finer than the finest grid counting with the finest grid's storage (a lower bound);
-    that field's precompute against the swept dense build of equal FLIP; the best FLIP
-    against exact SH's; the fastest Tucker render against the bare march."""
-    T = FIELD_TARGETS
-    fits = {k: r for k, r in rows.items() if r["kind"] == "fitted" and _flip(r) is not None}
-    if not fits:
-        return []
-    out = []
-    best = min(fits, key=lambda k: _flip(fits[k]))
-    ok = [k for k in fits if _flip(fits[k]) <= T["flip_at"]]
-    out.append(dict(key="flip_at", target=f"best field FLIP ({len(ok)} fields at <= "
-                                          f"{T['flip_at']:g})",
-                    want=f"<= {T['flip_at']:g}", measured=_flip(fits[best]), pair=best,
-                    reached=bool(ok)))
-    cand = []
-    for e in eq["dense_matching_fit"]:  # every fit with a FLIP, its dense front beside it
-        ip = e["interp"]
-        if ip.get("bracketed"):
-            cand.append((e["fit"], ip["storage_bytes"], ip["sweep_s"], False))
-        elif ip.get("side") == "below":  # finer than every grid: a lower bound
-            g = rows[ip["front"][-1]]
-            cand.append((e["fit"], g["storage_bytes"], g["precompute_s"], True))
-    pool = [c for c in cand if _flip(fits[c[0]]) <= T["flip_at"]] or \
-        [c for c in cand if not c[3]]
-    if pool:
-        k, d_bytes, d_s, lower = max(pool, key=lambda c: c[1] / fits[c[0]]["storage_bytes"])
-        f = fits[k]
-        at = _flip(f) <= T["flip_at"]
-        v = ratio(d_bytes, f["storage_bytes"])
-        note = ("" if at else f"; none at <= {T['flip_at']:g}") + (
-            "; finer than every grid: a lower bound" if lower else "")
-        out.append(dict(key="storage", target=f"storage: dense at equal FLIP / field (FLIP "
-                                               f"{_flip(f):.4f}{note})",
-                        want=f">= {T['storage_ratio']:g}x", measured=v, pair=k,
-                        reached=bool(at and v >= T["storage_ratio"])))
-        pv = ratio(f["precompute_s"], d_s)
-        out.append(dict(key="precompute", target="precompute: that field / swept dense at "
-                                                 "equal FLIP" + (" (an upper bound)"
-                                                                 if lower else ""),
-                        want=f"<= {T['precompute_vs_dense_max']:g}x", measured=pv, pair=k,
-                        reached=bool(at and pv is not None
-                                     and pv <= T["precompute_vs_dense_max"])))
-    v = ratio(_flip(fits[best]), _flip(rows["exact_sh"]))
-    out.append(dict(key="flip_exact", target="best field FLIP / exact-SH FLIP", pair=best,
-                    want=f"<= {T['flip_vs_exact_max']:g}x", measured=v,
-                    reached=None if v is None else bool(v <= T["flip_vs_exact_max"])))
-    tk = [k for k, r in fits.items() if r["model"] == "tucker" and r.get("render_vs_bare")]
-    if tk:
-        k = min(tk, key=lambda k: fits[k]["render_vs_bare"])
-        out.append(dict(key="render_bare", target="render: fastest Tucker field / bare march",
-                        pair=k, want=f"<= {T['render_vs_bare_max']:g}x",
-                        measured=fits[k]["render_vs_bare"],
-                        reached=bool(fits[k]["render_vs_bare"] <= T["render_vs_bare_max"])))
-    return out
-
-
-# --------------------------------------------------------------------------------------
-# Markdown
-
-
-def scene_markdown(res: dict, a) -> str:
-    s = res["scene"]
-    rows = res["rows"]
-    L = [f"### {s['name']} ({'x'.join(map(str, s['shape']))} voxels, {s['bands']} SH bands)",
-         "", *([f"Note: {res['note']}.", ""] if res.get("note") else []),
-         f"Render times and image error (FLIP, PSNR) both at {s['size'][0]}x{s['size'][1]}"
-         " (timed_size = error_size), against the reference "
-         f"({s['reference_directions']} directions). Ratios are to the dense grid with "
-         f"{res['dense_baseline']} nodes along the longest axis (x: dense / row; render "
-         "x bare: row / bare march); compile s: precompute + render compilation, apart "
-         "from the times; render s: median of the compiled calls, interleaved with the bare"
-         " march. † naive build timed on a node subset and extrapolated by lookups.",
-         "",
-         "| method | storage | precompute s | render s | compile s | field rel RMS | FLIP |"
-         " PSNR dB | storage x | precompute x naive | precompute x sweep | render x |"
-         " render x bare |",
-         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for name, r in rows.items():
-        im = r.get("image", {})
-        rs = r.get("render_s")
-        rs_txt = fnum(rs, ".3f") if rs is not None else (
-            f"{fnum(r.get('render_s_once'), '.1f')} (once)"
-            if r.get("render_s_once") is not None else "-")
-        pre = fnum(r.get("precompute_s"), ".2f") + ("†" if r.get("extrapolated") else "")
-        L.append(
-            f"| {name} | {fmt_bytes(r.get('storage_bytes'))} | {pre} | {rs_txt}"
-            f" | {fnum(_compile(r), '.1f')} | {fnum(r.get('field_rel_rms'), '.4f')}"
-            f" | {fnum(im.get('flip'), '.4f')} | {fnum(im.get('psnr_db'), '.2f')}"
-            f" | {fnum(r.get('storage_ratio'), '.3g')}"
-            f" | {fnum(r.get('precompute_ratio_naive'), '.3g')}"
-            f" | {fnum(r.get('precompute_ratio_sweep'), '.3g')}"
-            f" | {fnum(r.get('render_ratio'), '.2f')} | {fnum(r.get('render_vs_bare'), '.2f')} |")
-    eq = res["equal_error"]
-    L += ["", "**At equal image error** (" + eq["definition"] + "):", "",
-          "| dense grid | its FLIP | smallest fit with FLIP <= | its FLIP | storage x |"
-          " fastest such fit | precompute x naive | precompute x sweep | render x |",
-          "|---|---:|---|---:|---:|---|---:|---:|---:|"]
-    for e in eq["fit_matching_dense"]:
-        if e.get("fit"):
-            L.append(f"| {e['dense']} | {fnum(e['dense_flip'], '.4f')} | {e['fit']} |"
-                     f" {fnum(e['fit_flip'], '.4f')} | {fnum(e['storage_ratio'], '.3g')} |"
-                     f" {e['fastest_fit']} | {fnum(e['precompute_ratio_naive'], '.3g')}"
-                     f"{'†' if e['naive_extrapolated'] else ''} |"
-                     f" {fnum(e['precompute_ratio_sweep'], '.3g')} |"
-                     f" {fnum(e['render_ratio'], '.2f')} |")
-        else:
-            L.append(f"| {e['dense']} | {fnum(e['dense_flip'], '.4f')} | none (best: "
-                     f"{e['best_fit']}, FLIP {fnum(e['best_fit_flip'], '.4f')}) | - | - | - |"
-                     " - | - | - |")
-    L += ["", "(interp, the headline: the dense grid of exactly the fit's FLIP, its storage, "
-          "build and render times interpolated log-log in FLIP between the two grids of the"
-          " dense front that bracket it; discrete: the smallest grid run with FLIP <= the "
-          "fit's.)", "",
-          "| fitted field | its FLIP | storage x interp | precompute x naive interp |"
-          " precompute x sweep interp | render x interp | between |"
-          " smallest dense grid with FLIP <= | its FLIP |"
-          " storage x | precompute x naive | precompute x sweep | render x |",
-          "|---|---:|---:|---:|---:|---:|---|---|---:|---:|---:|---:|---:|"]
-    for e in eq["dense_matching_fit"]:
-        ip = e.get("interp") or {}
-        between = " / ".join(ip["between"]) if ip.get("bracketed") else (
-            "not bracketed (" + ("worse than the coarsest grid"
-                                 if ip.get("side") == "above" else
-                                 "better than the finest grid") + ")")
-        head = (f"| {e['fit']} | {fnum(e['fit_flip'], '.4f')} |"
-                f" {fnum(e.get('storage_ratio_interp'), '.3g')} |"
-                f" {fnum(e.get('precompute_ratio_naive_interp'), '.3g')} |"
-                f" {fnum(e.get('precompute_ratio_sweep_interp'), '.3g')} |"
-                f" {fnum(e.get('render_ratio_interp'), '.2f')} | {between} |")
-        if e.get("dense"):
-            L.append(head + f" {e['dense']} | {fnum(e['dense_flip'], '.4f')} |"
-                     f" {fnum(e['storage_ratio'], '.3g')} |"
-                     f" {fnum(e['precompute_ratio_naive'], '.3g')}"
-                     f"{'†' if e['naive_extrapolated'] else ''} |"
-                     f" {fnum(e['precompute_ratio_sweep'], '.3g')} |"
-                     f" {fnum(e['render_ratio'], '.2f')} |")
-        else:
-            L.append(head + " none of the grids run | - | - | - | - | - |")
-    pl = res.get("placement") or {}
-    if pl:
-        names = list(dict.fromkeys(k for e in pl.values() for k in e["flip"]))
-        L += ["", "**Placement per model** (unweighted, FLIP at the probe count; the best "
-              "is run at every count beside the paper's isosurface placement):", "",
-              "| model | samples | " + " | ".join(names) + " | best |",
-              "|---|---:|" + "---:|" * len(names) + "---|"]
-        for m, e in pl.items():
-            L.append(f"| {m} | {e['count']} | " + " | ".join(
-                fnum(e["flip"].get(k), ".4f") for k in names) + f" | {e['best']} |")
-    wp = res.get("weight_pairs") or []
-    if wp:
-        L += ["", "**Weighted against unweighted** (`[fit] weights`; each pair: same model, "
-              "samples and placement; storage x interp: the dense grid of the fit's FLIP "
-              "on the dense front / the fit):", "",
-              "| fit | weights | FLIP unweighted | FLIP weighted | weighted / unweighted |"
-              " field rel RMS (u / w) | precompute s (u / w) | storage x interp (u / w) |",
-              "|---|---|---:|---:|---:|---|---|---|"]
-        for e in wp:
-            L.append(f"| {e['unweighted']} | {e['weights']} | {fnum(e['flip'][0], '.4f')} |"
-                     f" {fnum(e['flip'][1], '.4f')} | {fnum(e['flip_ratio'], '.3f')} |"
-                     f" {fnum(e['field_rel_rms'][0], '.3f')} /"
-                     f" {fnum(e['field_rel_rms'][1], '.3f')} |"
-                     f" {fnum(e['precompute_s'][0], '.2f')} /"
-                     f" {fnum(e['precompute_s'][1], '.2f')} |"
-                     f" {fnum(e['storage_ratio_interp'][0], '.3g')} /"
-                     f" {fnum(e['storage_ratio_interp'][1], '.3g')} |")
-    for png in res.get("plots", []):
-        L += ["", f"![Pareto fronts, {s['name']}]({png})"]
-    L += ["", "**Targets** (measured in this run; at equal FLIP the interpolated figure is "
-          "the measurement, the discrete match beside it; reached only by the former):", "",
-          "| target | want | measured | reached | pair | discrete | discrete pair |",
-          "|---|---|---:|---|---|---:|---|"]
-    for t in res["targets"]:
-        L.append(f"| {t['target']} | {t['want']} | {fnum(t['measured'], '.3g')} |"
-                 f" {_yes(t['reached'])} |"
-                 f" {t.get('pair') or '-'} | {fnum(t.get('discrete'), '.3g')} |"
-                 f" {t.get('discrete_pair') or '-'} |")
-    ft = res.get("field_targets") or []
-    if ft:
-        L += ["", "**Issue 11's targets** (fitted fields; at FLIP <= "
-              f"{FIELD_TARGETS['flip_at']:g} where a field reaches it; the dense front "
-              "interpolated log-log):", "",
-              "| target | want | measured | reached | field |", "|---|---|---:|---|---|"]
-        for t in ft:
-            L.append(f"| {t['target']} | {t['want']} | {fnum(t['measured'], '.3g')} |"
-                     f" {_yes(t['reached'])} | {t.get('pair') or '-'} |")
-    return "\n".join(L)
-
-
-def _yes(reached) -> str:
-    return "yes" if reached else ("no" if reached is False else "-")
-
-
-def _compile(r):
-    c = [x for x in (r.get("compile_s"), r.get("precompute_compile_s")) if x is not None]
-    return sum(c) if c else None
-
-
-def _runs_lines(result: dict) -> list[str]:
-    """The processes a merged result came from (``runs``), each with its commit, command,
-    wall time and load; nothing for a single run."""
-    runs = result.get("runs") or []
-    if not runs:
-        return []
-    return ["Scenes measured as separate processes on the same machine (each scene's "
-            "own commit and load are in its `scene_machine`):", ""] + [
-        f"- `{r['command']}` at `{r['git'][:9]}`{' (dirty)' if r['dirty'] else ''}: "
-        f"{', '.join(r['scenes'])}, {r['wall_s'] / 60:.1f} min, load "
-        f"{r['loadavg_start'][0]:.1f} -> {r['loadavg_end'][0]:.1f}" for r in runs] + [""]
-
-
-def markdown(result: dict, a) -> str:
-    m = result["machine"]
-    L = ["# The paper's table, measured", "",
-         f"`python -m experiments.bench_paper{' --quick' if a.quick else ''}` on "
-         f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}"
-         f" ({m['backend']}); load average "
-         f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "
-         f"{' / '.join(f'{x:.1f}' for x in result['loadavg_end'])} at the end; "
-         f"{result['wall_s'] / 60:.1f} min wall ("
-         + ", ".join(f"{k} {r['wall_s'] / 60:.1f} min" for k, r in result["scenes"].items()
-                     if "wall_s" in r) + ").", "",
-         *_runs_lines(result),
-         f"Paper (2006): storage {PAPER['storage_ratio']:.0f}x smaller (30 MB -> 28 kB), "
-         f"precompute {PAPER['precompute_ratio']:.0f}x faster (47 min -> 55 s), render "
-         f"{PAPER['render_ratio']:.0f}x faster than trilinear lookups in the dense grid.", ""]
-    for key, res in result["scenes"].items():
-        if "skipped" in res:
-            L += [f"### {key}", "", f"Skipped: {res['skipped']}", ""]
-        else:
-            L += [scene_markdown(res, a), ""]
-    return "\n".join(L)
-
 
 # --------------------------------------------------------------------------------------
 
@@ -936,7 +527,8 @@ def scene_config(key: str, q: bool):
     rq = ["render.reference_directions=128", "visibility.directions=128"] if q else []
     if key == "paper":
         cfg = load_config(ROOT / "configs" / "paper.toml", rq)
-        return _with_resolution(cfg, [51, 43, 80]) if q else cfg  # quick: a quarter
+        # quick: a quarter of the paper's resolution
+        return with_sections(cfg, scene=dict(resolution=[51, 43, 80])) if q else cfg
     path = WDAS if key == "wdas" else SMOKE
     if not path.is_file():
         return f"{path} absent (../shared/data)"
@@ -949,7 +541,9 @@ def scene_config(key: str, q: bool):
     return load_config(ROOT / "configs" / "wdas_cloud.toml", over)
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """The command line, with what it implies (quick sizes, counts, the dense ladder
+    ``a.ladder`` and whether it is the command line's own, ``a.own_ladder``)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--scenes", default=None,
@@ -978,7 +572,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     q = a.quick
     a.out = a.out or results_path("bench_paper", q)
-    sizes = _sizes(a.size, q)
+    a.sizes = _sizes(a.size, q)
     a.repeats = 2 if q else REPEATS
     # Quick: one count for samples, probes and the naive subset, so that transfer_at
     # compiles once for all of them (a shared shape); the fits of a model share theirs.
@@ -998,20 +592,26 @@ def main(argv=None):
     a.placements = list(PLACEMENTS)
     a.weight_counts = [256] if q else [1000]  # the weighted pairs: at this count
     a.weights = list(WEIGHTS)
-    ladder = [5, 20] if q else [5, 8, 12, 20, 40]  # and each config's grid
-    own_ladder = bool(a.dense)
-    if own_ladder:
+    a.ladder = [5, 20] if q else [5, 8, 12, 20, 40]  # and each config's grid
+    a.own_ladder = bool(a.dense)
+    if a.own_ladder:
         try:
-            ladder = sorted({int(x) for x in a.dense.split(",")})
+            a.ladder = sorted({int(x) for x in a.dense.split(",")})
         except ValueError:
             p.error(f"--dense {a.dense!r}: expected a comma list of ints")
-    t0 = time.perf_counter()
     a.scenes = a.scenes or ("paper" if q else ",".join(SCENES))
-    keys = [k.strip() for k in a.scenes.split(",") if k.strip()]
-    for key in keys:
+    a.keys = [k.strip() for k in a.scenes.split(",") if k.strip()]
+    for key in a.keys:
         if key not in SCENES:
             p.error(f"--scenes: unknown scene {key!r}; expected one of {', '.join(SCENES)}")
-    args = dict(models=a.models, ladder=ladder, own_ladder=own_ladder,
+    return a
+
+
+def main(argv=None):
+    a = parse_args(argv)
+    q, sizes, keys, ladder = a.quick, a.sizes, a.keys, a.ladder
+    t0 = time.perf_counter()
+    args = dict(models=a.models, ladder=ladder, own_ladder=a.own_ladder,
                 naive_max_nodes=a.naive_max_nodes, naive_sample=a.naive_sample)
     result = dict(machine=machine_facts(), quick=q, sizes=sizes, paper=PAPER,
                   targets=TARGETS, field_targets=FIELD_TARGETS, args=args, scenes={},
@@ -1035,7 +635,7 @@ def main(argv=None):
             continue
         a.size = sizes[key]
         a.dense_baseline = 20 if q else cfg.dense.resolution
-        if own_ladder and a.dense_baseline not in ladder:  # --dense: that ladder only
+        if a.own_ladder and a.dense_baseline not in ladder:  # --dense: that ladder only
             a.dense_baseline = max(ladder)
         a.dense = sorted({*ladder, a.dense_baseline})
         sc = BenchScene(cfg, a.size, a.size)
@@ -1076,22 +676,6 @@ def resumable(out: Path, result: dict) -> dict:
         return {}
     return {k: r for k, r in (prev.get("scenes") or {}).items() if "rows" in r}
 
-
-def _with_fit(cfg, **fit):
-    """``cfg`` with ``[fit]`` keys replaced (validated again)."""
-    if all(getattr(cfg.fit, k) == v for k, v in fit.items()):
-        return cfg
-    d = config_to_dict(cfg)
-    d.pop("ablate", None)
-    d["fit"].update(fit)
-    return config_from_dict(d, source=cfg.source, base_dir=cfg.base_dir)
-
-
-def _with_resolution(cfg, res):
-    d = config_to_dict(cfg)
-    d.pop("ablate", None)
-    d["scene"]["resolution"] = list(res)
-    return config_from_dict(d, source=cfg.source, base_dir=cfg.base_dir)
 
 
 if __name__ == "__main__":

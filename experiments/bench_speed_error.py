@@ -49,10 +49,11 @@ Sweeps (SH bands 4 unless stated):
 - dense SH grids (swept build) with `DENSE_NODES` nodes on the long axis (cubic cells),
   down to 5: the dense front every fit's FLIP is located on.
 
-Equal error (`equal_errors`, `_common.equal_error`): each fit's FLIP interpolated
-log-log on the dense front, for storage (dense / fit), precompute and render (fit /
-dense); a fit the front does not bracket is listed, its ratio a bound. Issue 11's
-targets (`FIELD_TARGETS`) are evaluated beside issue 7's (`_common.TARGETS`).
+Equal error (`_fronts.per_cost_equal_errors`, the per-cost rule of `_fronts.equal_error`):
+each fit's FLIP interpolated log-log on the dense front of each cost, for storage
+(dense / fit), precompute and render (fit / dense); a fit the front does not bracket is
+listed, its ratio a bound. Issue 11's targets (`FIELD_TARGETS`) are evaluated beside
+issue 7's (`TARGETS`; both in `experiments._targets`).
 
 Then, in the same run:
 
@@ -86,11 +87,10 @@ from pathlib import Path
 
 import numpy as np
 
-from shfit.app.config import config_from_dict, config_to_dict, load_config
+from shfit.app.config import load_config
 from shfit.app.plots import pareto_front
-from shfit.app.run import fit_model
 from shfit.core import metrics as metrics
-from shfit.fields.dense import dense_field, dense_grid_sweep
+from shfit.fields.dense import dense_field
 from shfit.fields.poly import fit_polynomial
 from shfit.fields.tucker import grid_shape
 from shfit.render import image as render
@@ -98,12 +98,9 @@ from shfit.sampling import density_samples
 from shfit.scene import lighting as lighting
 from shfit.transport.visibility import transfer_at
 
-from ._common import (
-    FIELD_TARGETS,
-    REPEATS,
-    RESULTS,
-    SMOKE,
-    TARGETS,
+from ._fits import FitInputs, fit_config, fit_timed
+from ._fronts import FIELD_TARGETS, TARGETS, per_cost_equal_errors
+from ._harness import (
     TUCKER_DTYPE,
     TUCKER_GRID,
     TUCKER_GRID_QUICK,
@@ -111,37 +108,33 @@ from ._common import (
     TUCKER_RANKS_QUICK,
     TUCKER_SAMPLE_GRID,
     TUCKER_SAMPLE_GRID_QUICK,
-    WDAS,
     BenchScene,
-    bench_dense,
-    bench_transfer,
-    equal_error,
     exact_images,
-    finish_facts,
+    image_error,
+    reference_at,
+    smoke_overrides,
+)
+from ._machine import finish_facts, machine_facts
+from ._relight import relighting
+from ._results import (
+    RESULTS,
+    SMOKE,
+    WDAS,
     fmt_bytes,
     fnum,
-    gather_limit,
-    image_error,
-    interleaved,
     log,
-    machine_facts,
-    mitsuba_match,
-    mitsuba_sweep,
-    pixel_reference,
-    public_sweep,
     ratio,
-    reference_at,
     results_path,
     save_figure,
-    smoke_overrides,
-    timed,
     write_json,
     write_text,
 )
+from ._speed_md import markdown, where_it_loses
+from ._targets import speed_field_targets, speed_targets, speed_weight_pairs
+from ._throughput import bench_dense, bench_transfer, gather_limit
+from ._timing import REPEATS, interleaved, timed
 
 ROOT = RESULTS.parents[1]
-#: The relighting pair: transfer images rendered once, relit from the first to the second.
-RELIGHT_FROM, RELIGHT_TO = "soft_sky", "sun12"
 SCENES = ("default", "wdas", "smoke")
 #: Voxels on the smoke plume's long axis (it is 111x222x112 in the file): 64 gives
 #: 32x32x64, a quarter of the sphere cloud's 64^3 (the full run's time fits a session).
@@ -152,14 +145,6 @@ PLACEMENTS = ("isosurface", "density")
 #: Dense fronts: nodes on the long axis, down to 5 so that every fit is bracketed.
 DENSE_NODES = (5, 6, 8, 12, 16, 24, 32, 48, 64)
 DENSE_NODES_QUICK = (5, 8, 16, 24)
-
-
-def with_overrides(cfg, **sections):
-    d = config_to_dict(cfg)
-    d.pop("ablate", None)
-    for sec, kv in sections.items():
-        d[sec].update(kv)
-    return config_from_dict(d, source=cfg.source, base_dir=cfg.base_dir)
 
 
 def lights(cfg) -> dict:
@@ -192,8 +177,7 @@ class Bench:
             log(f"reference {name} at {a.error_size}^2: {r:.1f} s (compile {c:.1f})")
         self.probes = density_samples(v, a.probes, seed=1)
         self.probe_t = {}
-        self.samples = {}
-        self.grids = {}
+        self.inputs = FitInputs(sc)
         self.rows: list[dict] = []
         self.samples_T = None
 
@@ -245,31 +229,6 @@ class Bench:
             + " ".join(f"{k} {e['flip']:.4f}" for k, e in row["image"].items()))
         return row
 
-    def sample_set(self, count, bands, strategy=None):
-        strategy = strategy or self.sc.cfg.sampling.strategy
-        key = (count, bands, strategy)
-        if key not in self.samples:
-            sc = self.sc
-
-            def run():
-                pts = sc.samples(count, strategy=strategy)
-                pts = getattr(pts, "points", pts)
-                return pts, transfer_at(sc.volume, pts, bands, **sc.tkw)
-
-            t = timed(run, repeats=0)
-            self.samples[key] = (*t.result, t.median_s, t.compile_s)
-        return self.samples[key]
-
-    def swept_grid(self, nodes, bands):
-        """The swept SH grid a Tucker field factorises (built once; timed)."""
-        key = (nodes, bands)
-        if key not in self.grids:
-            sc = self.sc
-            res = grid_shape(sc.volume.bbox_min, sc.volume.bbox_max, nodes)
-            t = timed(lambda: dense_grid_sweep(sc.volume, res, bands, **sc.tkw), repeats=0)
-            self.grids[key] = (t.result, t.median_s, t.compile_s)
-        return self.grids[key]
-
     def fitted(self, model, count, bands=4, degree=None, sweep="", strategy=None,
                weights="none", rank=None, grid_nodes=None):
         """One `shfit.app.run.fit_model` field, measured. ``weights`` is ``[fit]
@@ -277,22 +236,14 @@ class Bench:
         light: it changes Tucker fields only); Tucker fields are stored in float16
         (``rank``, ``grid_nodes``: ``[fit] rank``, ``grid_resolution``)."""
         sc = self.sc
-        fitc = dict(weights=weights,
-                    channel_weights="uniform" if weights == "none" else "light")
-        if degree is not None:
-            fitc[{"global": "degree", "local": "local_degree", "mls": "mls_degree"}[model]] \
-                = degree
         tucker = model in ("tucker", "tucker_samples")
-        if tucker:
-            fitc.update(rank=list(rank), grid_resolution=grid_nodes,
-                        storage_dtype=TUCKER_DTYPE)
-        cfg = with_overrides(sc.cfg, fit=fitc)
+        cfg = fit_config(sc.cfg, model, weights, rank=rank, grid_nodes=grid_nodes,
+                         degree=degree)
         light_sh = lighting.project_sh(self.envs["sun12"], bands)
         wtag = "" if weights == "none" else f" w:{weights}"
         if model == "tucker":  # from the swept grid: no samples
-            grid, g_s, g_c = self.swept_grid(grid_nodes, bands)
-            t = timed(lambda: fit_model(model, cfg, None, None, sc.volume, camera=sc.cam,
-                                        light_sh=light_sh, grid=grid), repeats=0)
+            grid, g_s, g_c, _ = self.inputs.swept_grid(grid_nodes, bands)
+            t = fit_timed(sc, model, cfg, None, None, light_sh, grid=grid)
             field, f_s, f_c = t.result, t.median_s, t.compile_s
             tag = "x".join(map(str, rank))
             return self.measure(field, bands, label=f"tucker r{tag} g{grid_nodes}{wtag}",
@@ -301,10 +252,9 @@ class Bench:
                                 storage_dtype=TUCKER_DTYPE, sweep=sweep,
                                 precompute_s=g_s + f_s, grid_s=g_s, fit_s=f_s,
                                 precompute_compile_s=g_c + f_c), field
-        pts, vals, s_s, s_c = self.sample_set(count, bands, strategy)
+        pts, vals, s_s, s_c = self.inputs.samples(count, strategy, bands)
         strategy = strategy or cfg.sampling.strategy
-        t = timed(lambda: fit_model(model, cfg, pts, vals, sc.volume, camera=sc.cam,
-                                    light_sh=light_sh), repeats=0)
+        t = fit_timed(sc, model, cfg, pts, vals, light_sh)
         field, f_s, f_c = t.result, t.median_s, t.compile_s
         if tucker:
             label = f"tucker_samples r{'x'.join(map(str, rank))} g{grid_nodes} n{count}"
@@ -349,7 +299,7 @@ class Bench:
 
 
 # --------------------------------------------------------------------------------------
-# Render floor, visibility throughput, relighting
+# Render floor, visibility throughput
 
 
 def render_floor(sc: BenchScene, fields: dict, env, size: int) -> dict:
@@ -401,72 +351,8 @@ def visibility_throughput(sc: BenchScene, quick: bool) -> dict:
                      "(a trilinear lookup is 8 gathers)")
 
 
-def relighting(sc: BenchScene, field, bands, envs, refs, a) -> dict:
-    env_a, env_b = envs[RELIGHT_FROM], envs[RELIGHT_TO]
-    lb = lighting.project_sh(env_b, bands)
-    cam = render.Camera(sc.cam.origin, sc.cam.target, fov=sc.cam.fov, width=a.relight_size,
-                        height=a.relight_size)
-    t = timed(lambda: render.transfer_images(sc.volume, field, cam, **sc.rkw))
-    ti, ti_s, ti_c = t.result, t.median_s, t.compile_s
-    t_relight = timed(lambda: render.relight(ti, lb, background=env_b))
-    best = t_relight.median_s
-    t = timed(lambda: render.render_image(sc.volume, field, lb, cam, background=env_b,
-                                          **sc.rkw))
-    fresh_s, fresh_c = t.median_s, t.compile_s
-    # The relit image scored is the one timed (a.relight_size = the error size).
-    relit_err = image_error(t_relight.result, refs[RELIGHT_TO])
-    out = dict(size=cam.width, timed_size=cam.width, error_size=sc.cam_err.width,
-               pair=[RELIGHT_FROM, RELIGHT_TO],
-               field=getattr(field, "name", type(field).__name__), bands=bands,
-               transfer_images_s=ti_s, transfer_images_compile_s=ti_c, relight_s=best,
-               relight_min_s=t_relight.min_s, relight_max_s=t_relight.max_s,
-               fresh_render_s=fresh_s, fresh_compile_s=fresh_c,
-               fresh_over_relight=ratio(fresh_s, best), relit_image=relit_err)
-    log(f"relight {best * 1e3:.2f} ms vs fresh render {fresh_s:.3f} s "
-        f"(x{out['fresh_over_relight']:.0f}); relit FLIP {relit_err['flip']:.4f}")
-    del env_a
-    out["mitsuba"] = mitsuba_compare(sc, cam, env_b, relit_err["flip"], best, fresh_s,
-                                     ti_s, a)
-    return out
-
-
-def mitsuba_compare(sc, cam, env, flip_target, relight_s, fresh_s, ti_s, a) -> dict:
-    """Mitsuba 3 rendering ``env`` from scratch at the relit image's FLIP: scored against
-    the pixel-averaged reference (its box filter), the spp interpolated log-log on each
-    sampler's sweep, the best sampler timed apart from its scene load
-    (`_common.mitsuba_sweep`, `mitsuba_match`)."""
-    try:  # Mitsuba is optional: the comparison is reported as unavailable without it
-        import mitsuba  # noqa: F401
-
-        from shfit.interop import mitsuba as sm  # noqa: F401
-    except ImportError as e:
-        return dict(available=False, reason=f"mitsuba does not import: {e}")
-    try:
-        tb = pixel_reference(sc.volume, env, cam, directions=sc.cfg.render.reference_directions,
-                             shadow_step=sc.vstep)
-        ref_box = np.asarray(tb.result)
-        sweep = mitsuba_sweep(sc.volume, env, cam, ref_box, a.spps, seed0=0)
-        m = mitsuba_match(sweep, sc.volume, env, cam, ref_box, flip_target,
-                          repeats=a.repeats)
-        ms = m.get("render_s")
-        out = dict(available=True, variant=sweep["variant"], size=cam.width,
-                   pixel_reference_s=tb.median_s, sweep=public_sweep(sweep), match=m,
-                   flip_target=flip_target, reached_flip=bool(m.get("reached")),
-                   mitsuba_over_relight=ratio(ms, relight_s),
-                   mitsuba_over_fresh=ratio(ms, fresh_s),
-                   break_even_relights=(ti_s / (ms - relight_s)
-                                        if ms is not None and ms > relight_s else None))
-        if ms is not None:
-            log(f"mitsuba at FLIP {flip_target:.4f}: {m['sampler']} {m['spp']} spp, "
-                f"{ms:.3f} s; x{out['mitsuba_over_relight']:.0f} relight, "
-                f"x{out['mitsuba_over_fresh']:.2f} fresh render")
-        return out
-    except Exception as e:  # noqa: BLE001 - report and carry on
-        return dict(available=False, reason=f"{type(e).__name__}: {e}")
-
-
 # --------------------------------------------------------------------------------------
-# Plots and Markdown
+# Plots, placement
 
 
 def plots(rows, out_prefix: Path, light_names):
@@ -558,41 +444,6 @@ def best_placements(rows, light_names) -> dict:
     return out
 
 
-#: What each equal-error ratio is: (row key, dense cost over the field's (storage) or
-#: the field's over the dense grid's (times)).
-EQUAL_ERROR_KEYS = (("storage", "storage_bytes", True), ("precompute", "precompute_s", False),
-                    ("render", "render_s", False))
-
-
-def equal_errors(rows, light_names) -> list[dict]:
-    """Each 4-band fit's equal-FLIP costs on the dense front (`_common.equal_error`,
-    interpolated log-log), per light, stored in ``row["equal_error"][light]``: for
-    storage ``ratio`` = dense / field, for precompute and render field / dense; with
-    ``bracket`` ``inside`` the ratio is interpolated, otherwise it is a bound (``coarser``:
-    storage ratio at most, time ratios at least; ``finer``: the reverse). Returns the
-    fits (and lights) the storage front does not bracket."""
-    dense = [r for r in rows if r["kind"] == "dense" and r["bands"] == 4]
-    out = []
-    for r in rows:
-        if r["kind"] != "fitted" or r["bands"] != 4:
-            continue
-        r["equal_error"] = {}
-        for ln in light_names:
-            f = r["image"][ln]["flip"]
-            e = {}
-            for name, key, dense_over in EQUAL_ERROR_KEYS:
-                q = equal_error([(d.get(key), d["image"][ln]["flip"]) for d in dense], f)
-                mine = r.get(key)
-                q["ratio"] = (ratio(q["dense_at"], mine) if dense_over
-                              else ratio(mine, q["dense_at"]))
-                e[name] = q
-            r["equal_error"][ln] = e
-            if e["storage"]["bracket"] != "inside":
-                out.append(dict(label=r["label"], light=ln, flip=f,
-                                bracket=e["storage"]["bracket"]))
-    return out
-
-
 def placement_table(rows, light_names) -> list[dict]:
     """The placement sweep side by side: per model, FLIP under each light for each
     placement at one count (unweighted, 4 bands)."""
@@ -611,336 +462,11 @@ def placement_table(rows, light_names) -> list[dict]:
     return out
 
 
-def weight_pairs(rows, light_names) -> list[dict]:
-    """Each weighted fit beside its unweighted twin (same model, count, placement,
-    rank): FLIP, storage ratio at equal FLIP and precompute, per light."""
-    out = []
-    for w in rows:
-        if w.get("weights", "none") == "none" or w["bands"] != 4:
-            continue
-        twin = [r for r in rows if r is not w and r["model"] == w["model"]
-                and r.get("weights", "none") == "none" and r["bands"] == 4
-                and r.get("samples") == w.get("samples") and r.get("degree") == w.get("degree")
-                and r.get("strategy") == w.get("strategy") and r.get("rank") == w.get("rank")
-                and r.get("grid_nodes") == w.get("grid_nodes")]
-        if not twin:
-            continue
-        u = twin[0]
-        out.append(dict(unweighted=u["label"], weighted=w["label"], weights=w["weights"],
-                        precompute_s=[u["precompute_s"], w["precompute_s"]],
-                        flip={ln: [u["image"][ln]["flip"], w["image"][ln]["flip"]]
-                              for ln in light_names},
-                        storage_ratio={ln: [u["equal_error"][ln]["storage"]["ratio"],
-                                            w["equal_error"][ln]["storage"]["ratio"]]
-                                       for ln in light_names}))
-    return out
-
-
-def where_it_loses(rows, light_names) -> list[str]:
-    """Plain statements from the measured rows."""
-    out = []
-    ex = {r["bands"]: r for r in rows if r["kind"] == "exact_sh"}
-    if 4 in ex and "soft_sky" in light_names and "sharp_sun" in light_names:
-        soft, sharp = ex[4]["image"]["soft_sky"]["flip"], ex[4]["image"]["sharp_sun"]["flip"]
-        out.append(f"SH truncation: exact SH at 4 bands has FLIP {soft:.4f} under the soft "
-                   f"sky but {sharp:.4f} under the sharp 3-degree sun ({sharp / soft:.1f}x): "
-                   "the floor no spatial fit can go under; by band count under the sharp "
-                   "sun: " + ", ".join(f"{b} bands {ex[b]['image']['sharp_sun']['flip']:.4f}"
-                                      for b in sorted(ex)))
-    ex = {r["bands"]: r for r in rows if r["kind"] == "exact_sh"}
-    dense = [r for r in rows if r["kind"] == "dense" and r["bands"] == 4]
-    fits = [r for r in rows if r["kind"] == "fitted" and r["bands"] == 4]
-    for ln in light_names:
-        for d in sorted(dense, key=lambda r: r["storage_bytes"]):
-            ok = [f for f in fits if f["image"][ln]["flip"] <= d["image"][ln]["flip"]]
-            if ok:
-                f = min(ok, key=lambda r: r["storage_bytes"])
-                out.append(f"{ln}: {f['label']} (FLIP {f['image'][ln]['flip']:.4f}, "
-                           f"{fmt_bytes(f['storage_bytes'])}) matches {d['label']} (FLIP "
-                           f"{d['image'][ln]['flip']:.4f}, {fmt_bytes(d['storage_bytes'])}): "
-                           f"storage dense / fit {d['storage_bytes'] / f['storage_bytes']:.3g}x, "
-                           f"render time dense / fit {d['render_s'] / f['render_s']:.2f}x")
-            else:
-                out.append(f"{ln}: no fitted field reaches {d['label']}'s FLIP "
-                           f"{d['image'][ln]['flip']:.4f} ({fmt_bytes(d['storage_bytes'])})")
-                break
-    for ln in light_names:
-        if 4 in ex:
-            e4 = ex[4]["image"][ln]["flip"]
-            bestfit = min(fits, key=lambda r: r["image"][ln]["flip"]) if fits else None
-            bestd = min(dense, key=lambda r: r["image"][ln]["flip"]) if dense else None
-            s = f"{ln}: exact SH (4 bands) FLIP {e4:.4f}"
-            if bestfit:
-                s += (f"; best fit {bestfit['label']} FLIP "
-                      f"{bestfit['image'][ln]['flip']:.4f} "
-                      f"({bestfit['image'][ln]['flip'] / e4:.2f}x exact)")
-            if bestd:
-                s += (f"; best dense {bestd['label']} FLIP {bestd['image'][ln]['flip']:.4f} "
-                      f"({bestd['image'][ln]['flip'] / e4:.2f}x exact)")
-            top = max(ex)
-            s += (f"; exact SH with {top} bands FLIP {ex[top]['image'][ln]['flip']:.4f}")
-            out.append(s)
-    return out
-
-
-def markdown(res, a) -> str:
-    m = res["machine"]
-    names = res["lights"]
-    L = ["# Speed against error", "",
-         f"`python -m experiments.bench_speed_error{' --quick' if a.quick else ''}"
-         f"{'' if a.scene == 'default' else ' --scene ' + a.scene}` on "
-         f"{m['cpus']} CPU cores ({m['cpu']}), {m['dtype']}, jax {m['jax']}; load average "
-         f"{' / '.join(f'{x:.1f}' for x in m['loadavg_start'])} at the start, "
-         f"{' / '.join(f'{x:.1f}' for x in res['loadavg_end'])} at the end; "
-         f"{res['wall_s'] / 60:.1f} min. Scene {res['scene']['name']} "
-         f"{'x'.join(map(str, res['scene']['shape']))}; render times at {a.size}^2, FLIP at "
-         f"{a.error_size}^2 against each light's reference.", "",
-         "## Sweeps", "",
-         "| field | storage | precompute s | render s | field rel RMS | "
-         + " | ".join(f"FLIP {n}" for n in names) + " |",
-         "|---|---:|---:|---:|---:|" + "---:|" * len(names)]
-    for r in res["rows"]:
-        rs = fnum(r.get("render_s"), ".3f") + ("*" if r.get("render_extrapolated") else "") \
-            if r.get("render_s") is not None else \
-            f"{fnum(r.get('render_s_error_size'), '.1f')} @{a.error_size}"
-        L.append(f"| {r['label']} | {fmt_bytes(r.get('storage_bytes'))} |"
-                 f" {fnum(r.get('precompute_s'), '.2f')} | {rs} |"
-                 f" {fnum(r.get('field_rel_rms'), '.4f')} | "
-                 + " | ".join(fnum(r["image"][n]["flip"], ".4f") for n in names) + " |")
-    L += ["", "\\* render timed at the error size and scaled by the shaded samples (MLS "
-          "evaluates slowly).", "", "Where it loses and where it wins (measured):", ""]
-    L += [f"- {s}" for s in res["statements"]]
-    L += equal_error_markdown(res)
-    fl = res["render_floor"]["rows"]
-    L += ["", f"## Render against its floor ({res['render_floor']['size']}^2, same view, "
-          f"{res['render_floor']['note']})", "",
-          "| method | render s | compile s | x bare march | dense / this |",
-          "|---|---:|---:|---:|---:|"]
-    for k, v in fl.items():
-        L.append(f"| {k} | {v['render_s']:.3f} | {fnum(v['compile_s'], '.2f')} |"
-                 f" {fnum(v['x_bare'], '.2f')} | {fnum(v['dense_over_this'], '.2f')} |")
-    vt = res["visibility"]
-    L += ["", f"## Visibility throughput (volume {'x'.join(map(str, vt['shape']))})", "",
-          f"Random-gather limit of this machine (plain gather loop, same run): "
-          f"{vt['Mgathers_per_s']:.0f} M gathers/s.", "",
-          "| method | M lookups/s | lookups per gather | fraction of 8-gather bound |",
-          "|---|---:|---:|---:|"]
-    for r in vt["rows"]:
-        L.append(f"| {r['method']} | {r['Mlookups_per_s']:.1f} |"
-                 f" {r['lookups_per_gather']:.3f} | {r['gather_bound_fraction']:.2f} |")
-    rl = res["relighting"]
-    L += ["", f"## Relighting ({rl['pair'][0]} -> {rl['pair'][1]}, {rl['size']}^2, field "
-          f"{rl['field']})", "",
-          f"- transfer images once: {rl['transfer_images_s']:.3f} s; relight: "
-          f"{rl['relight_s'] * 1e3:.2f} ms; fresh render: {rl['fresh_render_s']:.3f} s "
-          f"(x{rl['fresh_over_relight']:.0f}); relit FLIP {rl['relit_image']['flip']:.4f} "
-          f"(at {rl['error_size']}^2)."]
-    mt = rl["mitsuba"]
-    if mt.get("available"):
-        m = mt["match"]
-        if m.get("render_s") is not None:
-            L.append(f"- Mitsuba 3 ({mt['variant']}) at FLIP {mt['flip_target']:.4f} "
-                     f"(against the pixel-averaged reference): {m['sampler']}, {m['spp']} "
-                     f"spp (interpolated {m['spp_interp']:.1f}), render {m['render_s']:.3f} s"
-                     f" (median of {m['repeats']}, scene load {m['load_s']:.2f} s apart), "
-                     f"timed FLIP {m['timed_flip']:.4f}: x{mt['mitsuba_over_relight']:.0f} "
-                     f"the relight time, x{mt['mitsuba_over_fresh']:.2f} our fresh render; "
-                     f"break-even {fnum(mt['break_even_relights'], '.2g')} relights.")
-        else:
-            L.append(f"- Mitsuba 3: {m.get('note')}.")
-    else:
-        L.append(f"- Mitsuba: not compared ({mt.get('reason')}).")
-    L += ["", "## Targets (measured in this run)", "",
-          "| target | want | measured | reached |", "|---|---|---:|---|"]
-    for t in res["targets"]:
-        L.append(f"| {t['target']} | {t['want']} | {fnum(t['measured'], '.3g')} |"
-                 f" {'yes' if t['reached'] else ('no' if t['reached'] is False else '-')} |")
-    L += ["", "Plots: " + ", ".join(f"`{p}`" for p in res["plots"])]
-    return "\n".join(L)
-
-
-def _bounded(q, fmt=".3g", dense_over=True) -> str:
-    """An equal-error ratio with its bound: ``<=`` / ``>=`` where the front does not
-    bracket the field (`equal_errors`)."""
-    v = fnum(q.get("ratio"), fmt)
-    if q.get("bracket") == "coarser":
-        return ("<= " if dense_over else ">= ") + v
-    if q.get("bracket") == "finer":
-        return (">= " if dense_over else "<= ") + v
-    return v
-
-
-def equal_error_markdown(res) -> list[str]:
-    names = res["lights"]
-    rows = [r for r in res["rows"] if r["kind"] == "fitted" and r["bands"] == 4]
-    L = ["", "## Equal error on the dense front (4 bands)", "",
-         "Each fit's FLIP located on the dense front (swept grids of "
-         + ", ".join(str(r["resolution"]) for r in res["rows"]
-                     if r["kind"] == "dense" and r["bands"] == 4)
-         + " nodes on the long axis), interpolated log-log (`_common.equal_error`): "
-         "storage = dense / field, precompute and render = field / dense grid of equal "
-         "FLIP. `<=` / `>=` mark bounds where the front does not bracket the fit "
-         "(coarser: no better than the 5-node grid; finer: better than every grid).", ""]
-    for ln in names:
-        L += [f"### {ln}", "",
-              "| field | FLIP | storage | dense storage at FLIP | storage ratio | "
-              "precompute ratio | render ratio | bracket |",
-              "|---|---:|---:|---:|---:|---:|---:|---|"]
-        for r in sorted(rows, key=lambda r: r["image"][ln]["flip"]):
-            e = r["equal_error"][ln]
-            at = e["storage"]["dense_at"]
-            L.append(f"| {r['label']} | {r['image'][ln]['flip']:.4f} | "
-                     f"{fmt_bytes(r['storage_bytes'])} | "
-                     f"{fmt_bytes(None if at is None else int(at))} | "
-                     f"{_bounded(e['storage'])} | "
-                     f"{_bounded(e['precompute'], dense_over=False)} | "
-                     f"{_bounded(e['render'], dense_over=False)} | "
-                     f"{e['storage']['bracket']} |")
-        L.append("")
-    ub = res.get("unbracketed", [])
-    L += ["### Bracketing", "",
-          ("Every fit is bracketed by the dense front under every light." if not ub else
-           f"{len(ub)} (fit, light) pairs the dense front does not bracket: "
-           + "; ".join(f"{u['label']} under {u['light']} (FLIP {u['flip']:.4f}, "
-                       f"{u['bracket']})" for u in ub) + "."), ""]
-    L += ["## Placement per model (unweighted, 4 bands)", "",
-          "Best placement (lowest FLIP averaged over the lights): "
-          + ", ".join(f"{m} {s}" for m, s in res["best_placement"].items()) + ".", "",
-          "| model | samples | placement | " + " | ".join(f"FLIP {n}" for n in names) + " |",
-          "|---|---:|---|" + "---:|" * len(names)]
-    for p in res["placement"]:
-        for st, fl in p["flip"].items():
-            L.append(f"| {p['model']} | {p['samples']} | {st} | "
-                     + " | ".join(f"{fl[n]:.4f}" for n in names) + " |")
-    L += ["", "## Weighted against unweighted (`[fit] weights = \"views\"`, "
-          "channel weights from the sun12 light)", "",
-          "| unweighted -> weighted | precompute s | "
-          + " | ".join(f"FLIP {n}" for n in names) + " | "
-          + " | ".join(f"storage ratio {n}" for n in names) + " |",
-          "|---|---:|" + "---:|" * (2 * len(names))]
-    for w in res["weight_pairs"]:
-        L.append(f"| {w['unweighted']} -> {w['weights']} | "
-                 f"{w['precompute_s'][0]:.2f} -> {w['precompute_s'][1]:.2f} | "
-                 + " | ".join(f"{w['flip'][n][0]:.4f} -> {w['flip'][n][1]:.4f}"
-                              for n in names) + " | "
-                 + " | ".join(f"{fnum(w['storage_ratio'][n][0])} -> "
-                              f"{fnum(w['storage_ratio'][n][1])}" for n in names) + " |")
-    return L
-
-
-def targets(res) -> list[dict]:
-    out = []
-    fl = res["render_floor"]["rows"]
-    fits = {k: v for k, v in fl.items() if k not in ("bare_march",) and
-            not k.startswith("dense")}
-    dense = next((v for k, v in fl.items() if k.startswith("dense")), None)
-    if fits and dense:
-        k = min(fits, key=lambda k: fits[k]["render_s"])
-        v = ratio(dense["render_s"], fits[k]["render_s"])
-        out.append(dict(target=f"render: dense trilinear / fitted ({k})",
-                        want=f">= {TARGETS['render_vs_dense']:g}x", measured=v,
-                        reached=bool(v >= TARGETS["render_vs_dense"])))
-        v = fits[k]["x_bare"]
-        out.append(dict(target=f"render: fitted ({k}) / bare march",
-                        want=f"<= {TARGETS['render_vs_bare_max']:g}x", measured=v,
-                        reached=bool(v <= TARGETS["render_vs_bare_max"])))
-    ex = next((r for r in res["rows"] if r["kind"] == "exact_sh" and r["bands"] == 4), None)
-    fit4 = [r for r in res["rows"] if r["kind"] == "fitted" and r["bands"] == 4]
-    if ex and fit4:
-        for ln in res["lights"]:
-            b = min(fit4, key=lambda r: r["image"][ln]["flip"])
-            v = ratio(b["image"][ln]["flip"], ex["image"][ln]["flip"])
-            out.append(dict(target=f"image error {ln}: best fit ({b['label']}) FLIP / "
-                                   "exact-SH FLIP",
-                            want=f"<= {TARGETS['flip_vs_exact_max']:g}x", measured=v,
-                            reached=bool(v <= TARGETS["flip_vs_exact_max"])))
-    mt = res["relighting"]["mitsuba"]
-    if mt.get("available"):
-        # Reached only when the Mitsuba images timed reach the FLIP (timed_flip).
-        v = mt["mitsuba_over_relight"]
-        out.append(dict(target="relight: Mitsuba at equal FLIP / relight",
-                        want=f">= {TARGETS['relight_vs_mitsuba']:g}x", measured=v,
-                        reached=None if v is None else
-                        bool(v >= TARGETS["relight_vs_mitsuba"] and mt["reached_flip"])))
-        v = mt["mitsuba_over_fresh"]
-        out.append(dict(target="new view: Mitsuba at equal FLIP / fresh render",
-                        want="> 1x", measured=v, reached=None if v is None else
-                        bool(v > 1 and mt["reached_flip"])))
-    else:
-        out.append(dict(target="relight vs Mitsuba", want=">= 100x", measured=None,
-                        reached=None))
-    return out
-
-
-def field_targets(res) -> list[dict]:
-    """Issue 11's targets under each light, from this run's rows (4 bands): a field at
-    FLIP <= 0.010; the largest storage ratio at equal FLIP among the fields the dense
-    front brackets (at FLIP <= 0.010 when any is); that field's precompute against the
-    swept dense build of equal FLIP; the best field's FLIP against exact SH; a Tucker
-    field's render against the bare march (the render floor)."""
-    T = FIELD_TARGETS
-    rows = res["rows"]
-    fits = [r for r in rows if r["kind"] == "fitted" and r["bands"] == 4]
-    ex = next((r for r in rows if r["kind"] == "exact_sh" and r["bands"] == 4), None)
-    out = []
-    if not fits:
-        return out
-    for ln in res["lights"]:
-        fl = {id(r): r["image"][ln]["flip"] for r in fits}
-        best = min(fits, key=lambda r: fl[id(r)])
-        ok = [r for r in fits if fl[id(r)] <= T["flip_at"]]
-        out.append(dict(target=f"{ln}: best field FLIP ({best['label']}; "
-                               f"{len(ok)} fields at <= {T['flip_at']:g})",
-                        want=f"<= {T['flip_at']:g}", measured=fl[id(best)],
-                        reached=bool(ok)))
-        # Bracketed fits, and those better than every grid (their ratio a lower bound:
-        # one of at least the target meets it).
-        inside = [r for r in fits if r["equal_error"][ln]["storage"]["bracket"]
-                  in ("inside", "finer")]
-        pool = [r for r in inside if fl[id(r)] <= T["flip_at"]] or \
-            [r for r in inside if r["equal_error"][ln]["storage"]["bracket"] == "inside"]
-        if pool:
-            b = max(pool, key=lambda r: r["equal_error"][ln]["storage"]["ratio"])
-            e = b["equal_error"][ln]
-            at = fl[id(b)] <= T["flip_at"]
-            v = e["storage"]["ratio"]
-            lower = e["storage"]["bracket"] == "finer"
-            out.append(dict(target=f"{ln}: storage, dense at equal FLIP / field "
-                                   f"({b['label']}, FLIP {fl[id(b)]:.4f}"
-                                   + ("" if at else f"; none at <= {T['flip_at']:g}")
-                                   + ("; a lower bound: finer than every grid" if lower
-                                      else "") + ")",
-                            want=f">= {T['storage_ratio']:g}x", measured=v,
-                            reached=bool(at and v >= T["storage_ratio"])))
-            p = e["precompute"]
-            bound = {"inside": "", "coarser": " (a lower bound: coarser than every grid)",
-                     "finer": " (an upper bound: finer than every grid)"}[p["bracket"]]
-            out.append(dict(target=f"{ln}: precompute, that field / swept dense at equal "
-                                   f"FLIP{bound}",
-                            want=f"<= {T['precompute_vs_dense_max']:g}x",
-                            measured=p["ratio"],
-                            reached=bool(at and p["ratio"] is not None
-                                         and p["ratio"] <= T["precompute_vs_dense_max"]
-                                         and p["bracket"] != "coarser")))
-        if ex:
-            v = ratio(fl[id(best)], ex["image"][ln]["flip"])
-            out.append(dict(target=f"{ln}: best field FLIP / exact-SH FLIP",
-                            want=f"<= {T['flip_vs_exact_max']:g}x", measured=v,
-                            reached=bool(v <= T["flip_vs_exact_max"])))
-    fl = res["render_floor"]["rows"]
-    for k, v in fl.items():
-        if k.startswith("tucker"):
-            out.append(dict(target=f"render: {k} / bare march ({res['render_floor']['size']}"
-                                   "^2)", want=f"<= {T['render_vs_bare_max']:g}x",
-                            measured=v["x_bare"],
-                            reached=bool(v["x_bare"] <= T["render_vs_bare_max"])))
-    return out
-
-
 # --------------------------------------------------------------------------------------
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """The command line, with what it implies (quick sizes, probes, Mitsuba's spp)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--size", type=int, help="image size of every timed render that has an "
@@ -963,14 +489,19 @@ def main(argv=None):
     a.relight_size = a.size
     a.repeats = 2 if q else REPEATS
     a.spps = [1, 4, 16, 64] if q else [1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
-    t0 = time.perf_counter()
+    return a
+
+
+def scene_config(a):
+    """The config of ``a.scene`` (quick: smaller), or None when its file is absent."""
+    q = a.quick
     over = ["scene.resolution=32", "render.reference_directions=128",
             "visibility.directions=128"] if q else []
     if a.scene in ("wdas", "smoke"):
         path = WDAS if a.scene == "wdas" else SMOKE
         if not path.is_file():
             log(f"--scene {a.scene}: {path} is absent (../shared/data): skipped")
-            return 0
+            return None
         scene = ([] if a.scene == "wdas" else
                  smoke_overrides(SMOKE_VOXELS_QUICK if q else SMOKE_VOXELS))
         if q and a.scene == "wdas":
@@ -978,21 +509,16 @@ def main(argv=None):
         cfg = load_config(ROOT / "configs" / "wdas_cloud.toml", scene + over[1:])
     else:
         cfg = load_config(ROOT / "configs" / "default.toml", over)
-    a.out = a.out or results_path("bench_speed_error" + ("" if a.scene == "default" else
-                                                         f"_{a.scene}"), q)
-    sc = BenchScene(cfg, a.size, a.size)
-    envs = lights(cfg)
-    log(f"== {sc.name} {sc.volume.shape}; render {a.size}^2, error {a.error_size}^2")
-    res = dict(machine=machine_facts(), quick=q, size=a.size, timed_size=a.size,
-               error_size=a.size, floor_size=a.floor_size, scene_option=a.scene,
-               scene=sc.facts(), lights=list(envs), targets_wanted=TARGETS,
-               field_targets_wanted=FIELD_TARGETS)
-    b = Bench(sc, envs, a)
-    res["references"] = b.ref_s
+    return cfg
 
+
+def sweep(b: Bench, a, cfg) -> tuple[dict, dict, int]:
+    """The fits and grids of the sweeps (module docstring), measured into ``b.rows``:
+    returns the fields the render floor times (``keep``), the best placement per model
+    and the fixed sample count."""
+    q = a.quick
     counts = [100, 400] if q else [125, 250, 500, 1000, 2000, 4000]
     mls_counts = [400] if q else [1000, 4000]
-    a.slow_models = ()  # every render is timed at the error size (no scaling)
     nfix = 400 if q else 2000
     nmls = mls_counts[0]
     own = cfg.sampling.strategy
@@ -1014,7 +540,7 @@ def main(argv=None):
         for strategy in PLACEMENTS:
             if strategy != own:
                 b.fitted(model, n, sweep="placement", strategy=strategy)
-    best_place = best_placements(b.rows, list(envs))
+    best_place = best_placements(b.rows, list(b.envs))
     # Weighted / unweighted pairs: [fit] weights = "views" at each model's best placement
     # (its unweighted twin is already measured).
     for model, n in (("global", nfix), ("local", nfix), ("mls", nmls)):
@@ -1048,12 +574,36 @@ def main(argv=None):
             b.dense(16 if q else 32, bands=L, sweep="bands")
             b.fitted("global", nfix, bands=L, sweep="bands")
             b.fitted("local", nfix, bands=L, sweep="bands")
+    return keep, best_place, nfix
+
+
+def main(argv=None):
+    a = parse_args(argv)
+    q = a.quick
+    t0 = time.perf_counter()
+    cfg = scene_config(a)
+    if cfg is None:
+        return 0
+    a.out = a.out or results_path("bench_speed_error" + ("" if a.scene == "default" else
+                                                         f"_{a.scene}"), q)
+    sc = BenchScene(cfg, a.size, a.size)
+    envs = lights(cfg)
+    log(f"== {sc.name} {sc.volume.shape}; render {a.size}^2, error {a.error_size}^2")
+    res = dict(machine=machine_facts(), quick=q, size=a.size, timed_size=a.size,
+               error_size=a.size, floor_size=a.floor_size, scene_option=a.scene,
+               scene=sc.facts(), lights=list(envs), targets_wanted=TARGETS,
+               field_targets_wanted=FIELD_TARGETS)
+    b = Bench(sc, envs, a)
+    res["references"] = b.ref_s
+
+    a.slow_models = ()  # every render is timed at the error size (no scaling)
+    keep, best_place, nfix = sweep(b, a, cfg)
     res["best_placement"] = best_place
     res["rows"] = b.rows
     res["statements"] = where_it_loses(b.rows, list(envs))
-    res["unbracketed"] = equal_errors(b.rows, list(envs))
+    res["unbracketed"] = per_cost_equal_errors(b.rows, list(envs))
     res["placement"] = placement_table(b.rows, list(envs))
-    res["weight_pairs"] = weight_pairs(b.rows, list(envs))
+    res["weight_pairs"] = speed_weight_pairs(b.rows, list(envs))
     write_json(a.out, res)
 
     res["render_floor"] = render_floor(sc, dict(sorted(keep.items())), envs["sun12"],
@@ -1062,7 +612,7 @@ def main(argv=None):
     gl = keep.get(f"local@{nfix}") or keep.get(f"global@{nfix}")
     res["relighting"] = relighting(sc, gl[0], gl[1], envs, b.refs, a)
     res["plots"] = plots(b.rows, a.out.with_suffix(""), list(envs))
-    res["targets"] = targets(res) + field_targets(res)
+    res["targets"] = speed_targets(res) + speed_field_targets(res)
     res["loadavg_end"] = finish_facts(res["machine"])["loadavg_end"]
     res["wall_s"] = time.perf_counter() - t0
     write_json(a.out, res)

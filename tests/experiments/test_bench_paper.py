@@ -1,6 +1,7 @@
 """experiments.bench_paper's bookkeeping (no benchmark runs here): issue 11's targets
-from a small table of rows, the equal-FLIP interpolation they read, and the resume rule
-of an interrupted run."""
+from a small table of rows (`experiments._targets.paper_field_targets`), the equal-FLIP
+interpolation on the storage front they read (`experiments._fronts.storage_front_matches`),
+and the resume rule of an interrupted run."""
 
 from __future__ import annotations
 
@@ -14,6 +15,16 @@ import pytest
 @pytest.fixture(scope="module")
 def bp():
     return importlib.import_module("experiments.bench_paper")  # imports shfit (jax)
+
+
+@pytest.fixture(scope="module")
+def tg():
+    return importlib.import_module("experiments._targets")
+
+
+@pytest.fixture(scope="module")
+def fr():
+    return importlib.import_module("experiments._fronts")
 
 
 def _rows():
@@ -41,10 +52,10 @@ def _rows():
     return rows
 
 
-def test_field_targets_interpolate_on_the_dense_front(bp):
+def test_field_targets_interpolate_on_the_dense_front(tg, fr):
     rows = _rows()
-    eq = bp.equal_flip_matches(rows)
-    t = {x["key"]: x for x in bp.field_targets(rows, eq)}
+    eq = fr.storage_front_matches(rows)
+    t = {x["key"]: x for x in tg.paper_field_targets(rows, eq)}
     # Two fields at FLIP <= 0.01: local (bracketed) and MLS (finer than every grid).
     assert t["flip_at"]["pair"] == "mls@1000" and t["flip_at"]["reached"] is True
     assert t["flip_at"]["measured"] == pytest.approx(0.0045)
@@ -64,18 +75,18 @@ def test_field_targets_interpolate_on_the_dense_front(bp):
     assert t["render_bare"]["reached"] is True
 
 
-def test_field_targets_none_at_the_flip(bp):
+def test_field_targets_none_at_the_flip(tg, fr):
     """No field at FLIP <= 0.01: the storage ratio is of the bracketed fields, not
     reached; without fits there are no targets."""
     rows = _rows()
     for k in ("local@1000", "mls@1000"):
         del rows[k]
-    t = {x["key"]: x for x in bp.field_targets(rows, bp.equal_flip_matches(rows))}
+    t = {x["key"]: x for x in tg.paper_field_targets(rows, fr.storage_front_matches(rows))}
     assert t["flip_at"]["reached"] is False
     assert t["storage"]["reached"] is False and t["precompute"]["reached"] is False
     assert "none at <= 0.01" in t["storage"]["target"]
     no_fits = {k: r for k, r in rows.items() if r["kind"] != "fitted"}
-    assert bp.field_targets(no_fits, bp.equal_flip_matches(no_fits)) == []
+    assert tg.paper_field_targets(no_fits, fr.storage_front_matches(no_fits)) == []
 
 
 def test_fit_names(bp):
