@@ -59,8 +59,10 @@ Per cloud and g (docs/design.md, physics: bounces):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -190,7 +192,45 @@ def _fitted(setup, cfg, quick):
     return out, dict(strategy=sc.strategy, count=int(pts.shape[0]))
 
 
-def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
+@dataclasses.dataclass(frozen=True, eq=False)
+class Cloud:
+    """One cloud at one ``g``: its config and run setup, the medium its bounces 2..N
+    iterate in (``red``), the converged count ``M``, the table's ``Ns``, the methods'
+    grid ``res`` and the reference's ``ref_res``."""
+
+    name: str
+    g: float
+    cfg: Any
+    setup: RunSetup
+    red: Any
+    M: int
+    Ns: list
+    res: Any
+    ref_res: tuple
+
+    @property
+    def lit(self) -> dict:
+        return dict(phase_g=self.g, sun=self.setup.sun)
+
+
+class Series(NamedTuple):
+    """The bounces' partial sums and the converged image: ``cum[n-1]`` bounces 2..n
+    (the forward part counts from bounce 2), the covered-pixel ``mask``, each bounce's
+    mean radiance, the image up to ``M``, the converged image, the tail's share and
+    the last two radiance ratios."""
+
+    cum: np.ndarray
+    mask: np.ndarray
+    means: list
+    upto_M: np.ndarray
+    conv: np.ndarray
+    tail: float
+    q: float
+    q_prev: float
+
+
+def make_cloud(name: str, g: float, args) -> Cloud:
+    """The config of cloud ``name`` at albedo `ALBEDO` and HG ``g``, and its run setup."""
     quick = args.quick
     over = [f"scene.albedo={ALBEDO}", f"scene.phase_g={g}", f"camera.width={args.size}",
             f"camera.height={args.size}", "render.bounces=1"]
@@ -198,26 +238,34 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     setup = RunSetup.from_config(cfg, probes=False)
     if setup.sun is None:
         raise SystemExit(f"bench_bounces: {SCENES[name]} has no direct sun")
-    vol, cam, K = setup.volume, setup.camera, setup.bands ** 2
+    vol = setup.volume
     red = _bounce_medium(vol, g)
-    bkw = setup.transfer_kw
-    lit = dict(phase_g=g, sun=setup.sun)
     M = args.converged
     Ns = [n for n in args.bounces if n <= M]
     res = dense_resolution(cfg, vol)
     ref_res = tuple(min(int(v), 2 * r) for v, r in zip(vol.shape, res, strict=True))
     C.log(f"{name}, g = {g:g}: volume {vol.shape}, grid {res}, reference grid {ref_res},"
           f" {args.size}^2, M = {M}")
+    return Cloud(name, g, cfg, setup, red, M, Ns, res, ref_res)
 
-    # 1. precompute on the methods' grid: the seed, then M - 1 bounces
-    single, seed, fwd, seed_t = _seed(setup, red, res, repeats)
-    per, chain_t = _chain(red, seed, M - 1, bkw)
+
+def precompute(c: Cloud, repeats: int):
+    """1. Precompute on the methods' grid: the seed, then ``M - 1`` bounces:
+    ``(single, fwd, seed timings, per-bounce transfer, chain timings)``."""
+    single, seed, fwd, seed_t = _seed(c.setup, c.red, c.res, repeats)
+    per, chain_t = _chain(c.red, seed, c.M - 1, c.setup.transfer_kw)
     C.log(f"  seed {seed_t['seed_s']:.2f} s; bounce {chain_t['bounce_s']:.3f} s"
           f" ({chain_t['bounce_min_s']:.3f}-{chain_t['bounce_max_s']:.3f}, compile"
           f" {chain_t['compile_s']:.1f} s)")
+    return single, fwd, seed_t, per, chain_t
 
-    # 2. renders: the exact single scattering once; each bounce's image (linear in the
-    #    grid: the N-bounce image is their partial sum)
+
+def render_bounces(c: Cloud, single, fwd, per, repeats: int):
+    """2. Renders: the exact single scattering once; each bounce's image (linear in the
+    grid: the N-bounce image is their partial sum); the dense grid single and with its
+    bounces folded, interleaved. ``(ss, bimg, fimg, one, rt, renders)``."""
+    setup, cfg, lit = c.setup, c.cfg, c.lit
+    vol, cam, K = setup.volume, setup.camera, setup.bands ** 2
     ref_t = C.timed(lambda: render.render_reference(
         vol, setup.env, cam, directions=cfg.render.reference_directions,
         shadow_step=setup.vis_step, **lit, **setup.render_kw), repeats=0)
@@ -227,11 +275,11 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     bimg = [np.asarray(render.ms_image(vol, t, setup.light_sh, cam, sun=setup.sun, **mkw),
                        np.float64) for t in per]
     fimg = 0.0 if fwd is None else np.asarray(render.ms_image(
-        vol, fwd, setup.light_sh, cam, sun=setup.sun, phase_g=g, **mkw), np.float64)
+        vol, fwd, setup.light_sh, cam, sun=setup.sun, phase_g=c.g, **mkw), np.float64)
     ms_t = C.timed(lambda: render.ms_image(vol, per[0], setup.light_sh, cam, sun=setup.sun,
                                         **mkw), repeats)
     one = _fields(setup, single, K)
-    nmax = max(Ns)
+    nmax = max(c.Ns)
     # what shfit run folds into the dense grid: the diffuse bounces (g = 0) or the
     # forward part (g > 0; the diffuse ones are then the separate ms_image)
     if nmax == 1:
@@ -251,13 +299,18 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     renders = dict(reference_single_s=ref_t.median_s, reference_compile_s=ref_t.compile_s,
                    ms_image=ms_t.record("render_s"),
                    **{k: t.record("render_s") for k, t in rt.items()})
+    return ss, bimg, fimg, one, rt, renders
 
-    # 3. errors: N bounces against M (converged)
+
+def converged(c: Cloud, ss, bimg, fimg) -> Series:
+    """3a. The bounces' partial sums and the converged image: ``M`` bounces plus the
+    geometric tail."""
     # cum[n-1]: bounces 2..n (the forward part counts from bounce 2)
     cum = np.cumsum(np.stack([np.zeros_like(ss)] + bimg), axis=0)
     cum[1:] += fimg
-    _, d = cam.rays()
-    bg = np.asarray(setup.env.radiance(d), np.float64)
+    _, d = c.setup.camera.rays()
+    bg = np.asarray(c.setup.env.radiance(d), np.float64)
+    M = c.M
     upto_M = ss + cum[M - 1]
     mask = np.abs(upto_M - bg) > COVERED_REL * np.mean(upto_M)
     means = [float(np.mean(b[mask])) for b in bimg]
@@ -265,67 +318,102 @@ def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
     # its dominant eigenvalue q, so the light after bounce M is bimg_M q / (1 - q)
     q = means[-1] / means[-2] if means[-2] > 0 else None
     if q is None or not 0 < q < 1:
-        raise SystemExit(f"bench_bounces: {name}: bounce {M} / {M - 1} radiance ratio {q}:"
-                         " not a converging series")
+        raise SystemExit(f"bench_bounces: {c.name}: bounce {M} / {M - 1} radiance ratio"
+                         f" {q}: not a converging series")
     conv = upto_M + bimg[-1] * (q / (1 - q))
     tail = float(np.mean((conv - upto_M)[mask]) / np.mean(conv[mask]))
     q_prev = means[-2] / means[-3]
+    return Series(cum, mask, means, upto_M, conv, tail, q, q_prev)
+
+
+def own_errors(c: Cloud, quick: bool, one, rt, ss, mask):
+    """3b. The fields' own error: the dense grid's and the fits' single scattering
+    against the reference's. ``(own, dense_ss, fit_ss, sampling)``."""
+    setup, vol = c.setup, c.setup.volume
     dense_ss = np.asarray(rt["dense_single"].result, np.float64)
-    fits, sampling = _fitted(setup, cfg, quick)
+    fits, sampling = _fitted(setup, c.cfg, quick)
     own = {"dense": dict(storage_bytes=int(one[0].storage_bytes + one[1].storage_bytes),
                          **_errors(dense_ss, ss, mask))}
     fit_ss = {}
     for m, (f, s, nbytes) in fits.items():
-        fit_ss[m] = np.asarray(render.render_image(vol, f, setup.light_sh, cam,
-                                                   background=setup.env, sun_field=s, **lit,
-                                                   **setup.render_kw), np.float64)
+        fit_ss[m] = np.asarray(render.render_image(vol, f, setup.light_sh, setup.camera,
+                                                   background=setup.env, sun_field=s,
+                                                   **c.lit, **setup.render_kw), np.float64)
         own[m] = dict(storage_bytes=nbytes, **_errors(fit_ss[m], ss, mask))
+    return own, dense_ss, fit_ss, sampling
+
+
+def error_rows(c: Cloud, s: Series, ss, dense_ss, fit_ss, seed_t, chain_t) -> list:
+    """3c. The table: N bounces against ``M`` (converged), per field."""
     rows = []
-    for N in Ns:
-        extra = cum[N - 1]
+    conv, mask = s.conv, s.mask
+    for N in c.Ns:
+        extra = s.cum[N - 1]
         row = dict(N=N, bounce_s=None if N == 1 else chain_t["per_call_s"][N - 2],
                    precompute_s=(seed_t.get("single", seed_t)["seed_s"] if N == 1 else
                                  seed_t["seed_s"] + (N - 1) * chain_t["bounce_s"]),
-                   mean_bounce_radiance=None if N == 1 else means[N - 2],
+                   mean_bounce_radiance=None if N == 1 else s.means[N - 2],
                    truncation=_errors(ss + extra, conv, mask),
                    dense=_errors(dense_ss + extra, conv, mask),
                    **{m: _errors(fit_ss[m] + extra, conv, mask) for m in FITS})
         rows.append(row)
         C.log(f"  N = {N}: truncation mean|diff|/mean {row['truncation']['mean_abs_rel']:.4f}"
               f" FLIP {row['truncation']['flip']:.4f}; local FLIP {row['local']['flip']:.4f}")
+    return rows
+
+
+def bounces_needed(own: dict, rows: list) -> dict:
+    """The smallest N whose truncation error is below each field's own error, by each
+    metric (None: none)."""
     needed = {}
     for m, e in own.items():
         needed[m] = {}
         for key in ("mean_abs_rel", "flip"):
             hit = [r["N"] for r in rows if r["truncation"][key] < e[key]]
             needed[m][key] = hit[0] if hit else None
+    return needed
 
-    # the reference's grid (full runs): its bounce cost and the methods' grid error
-    ref_grid = None
-    if not args.no_reference_grid:
-        nr = min(REF_GRID_BOUNCES, M)
-        C.log(f"  reference grid {ref_res}: seed + {nr - 1} bounces ...")
-        _, rseed, rfwd, rseed_t = _seed(setup, red, ref_res, 1)
-        rper, rchain_t = _chain(red, rseed, nr - 1, bkw)
-        rimg = np.asarray(render.ms_image(vol, sum(rper[1:], rper[0]), setup.light_sh, cam,
-                                       sun=setup.sun, **mkw), np.float64)
-        if rfwd is not None:
-            rimg = rimg + np.asarray(render.ms_image(vol, rfwd, setup.light_sh, cam,
-                                                  sun=setup.sun, phase_g=g, **mkw))
-        ref_n = ss + rimg
-        ref_grid = dict(resolution=list(ref_res), bounces=nr, **rseed_t, **rchain_t,
-                        methods_grid_vs_reference_grid=_errors(ss + cum[nr - 1], ref_n,
-                                                               mask),
-                        single_vs_reference_grid=_errors(ss, ref_n, mask))
-        C.log(f"  reference grid: bounce {rchain_t['bounce_s']:.2f} s; methods' grid vs it"
-              f" at N = {nr}: FLIP {ref_grid['methods_grid_vs_reference_grid']['flip']:.4f}")
+
+def reference_grid(c: Cloud, ss, cum, mask) -> dict:
+    """The reference's grid (full runs): its bounce cost and the methods' grid error."""
+    setup, g, red = c.setup, c.g, c.red
+    vol, cam, mkw = setup.volume, setup.camera, setup.render_kw
+    nr = min(REF_GRID_BOUNCES, c.M)
+    C.log(f"  reference grid {c.ref_res}: seed + {nr - 1} bounces ...")
+    _, rseed, rfwd, rseed_t = _seed(setup, red, c.ref_res, 1)
+    rper, rchain_t = _chain(red, rseed, nr - 1, setup.transfer_kw)
+    rimg = np.asarray(render.ms_image(vol, sum(rper[1:], rper[0]), setup.light_sh, cam,
+                                   sun=setup.sun, **mkw), np.float64)
+    if rfwd is not None:
+        rimg = rimg + np.asarray(render.ms_image(vol, rfwd, setup.light_sh, cam,
+                                              sun=setup.sun, phase_g=g, **mkw))
+    ref_n = ss + rimg
+    ref_grid = dict(resolution=list(c.ref_res), bounces=nr, **rseed_t, **rchain_t,
+                    methods_grid_vs_reference_grid=_errors(ss + cum[nr - 1], ref_n, mask),
+                    single_vs_reference_grid=_errors(ss, ref_n, mask))
+    C.log(f"  reference grid: bounce {rchain_t['bounce_s']:.2f} s; methods' grid vs it"
+          f" at N = {nr}: FLIP {ref_grid['methods_grid_vs_reference_grid']['flip']:.4f}")
+    return ref_grid
+
+
+def bench_cloud(name: str, g: float, args, repeats: int) -> dict:
+    c = make_cloud(name, g, args)
+    single, fwd, seed_t, per, chain_t = precompute(c, repeats)
+    ss, bimg, fimg, one, rt, renders = render_bounces(c, single, fwd, per, repeats)
+    s = converged(c, ss, bimg, fimg)
+    own, dense_ss, fit_ss, sampling = own_errors(c, args.quick, one, rt, ss, s.mask)
+    rows = error_rows(c, s, ss, dense_ss, fit_ss, seed_t, chain_t)
+    needed = bounces_needed(own, rows)
+    ref_grid = None if args.no_reference_grid else reference_grid(c, ss, s.cum, s.mask)
+    vol, cfg = c.setup.volume, c.cfg
     return dict(scene=name, config=SCENES[name], phase_g=g, albedo=ALBEDO,
-                shape=list(vol.shape), grid=list(res), size=[args.size, args.size],
+                shape=list(vol.shape), grid=list(c.res), size=[args.size, args.size],
                 directions=cfg.visibility.directions,
-                reference_directions=cfg.render.reference_directions, bands=setup.bands,
-                converged_bounces=M, tail_after_converged=tail, tail_ratio=q,
-                tail_ratio_previous=q_prev, upto_converged_vs_converged=_errors(upto_M, conv, mask),
-                covered_pixels=int(mask[..., 0].sum()), seed=seed_t, bounce=chain_t,
+                reference_directions=cfg.render.reference_directions, bands=c.setup.bands,
+                converged_bounces=c.M, tail_after_converged=s.tail, tail_ratio=s.q,
+                tail_ratio_previous=s.q_prev,
+                upto_converged_vs_converged=_errors(s.upto_M, s.conv, s.mask),
+                covered_pixels=int(s.mask[..., 0].sum()), seed=seed_t, bounce=chain_t,
                 renders=renders, sampling=sampling, own_error=own, rows=rows,
                 bounces_needed=needed, reference_grid=ref_grid)
 

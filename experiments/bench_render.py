@@ -109,16 +109,11 @@ def save(img_dir, name, img):
     write_png(img_dir / f"{name}.png", img)
 
 
-def bench_scene(label, volume, args, img_dir):
+def precompute_fields(volume, args):
+    """The dense grid, and the global and the local fit on shared density samples:
+    ``(fields, skipped)``, ``fields`` name -> ``(field, precompute_s)``, ``skipped`` the
+    fits' row when they failed (else None)."""
     bands = args.bands
-    env, env2 = sky(), sky(sun_dir=(-0.7, -0.3, 0.4))
-    l_sh = lighting.project_sh(env, bands)
-    cam = camera(args.size)
-    occ = render.build_occupancy(volume)
-    rows = {}
-    log(f"\n== {label}: shape {volume.shape}, sigma_scale {float(volume.sigma_scale):.3g},"
-        f" occupied bricks {occ.occupied_fraction:.2f}, {args.size}^2 timed and scored")
-
     fields = {}
     t = timed(lambda: dense_grid_naive(volume, (args.dense_res,) * 3, bands,
                                        directions=args.directions), 0)
@@ -138,10 +133,14 @@ def bench_scene(label, volume, args, img_dir):
         fields["local"] = (tl.result, shared_s + tl.median_s)
     except Exception as e:  # noqa: BLE001 - report and carry on
         log(f"fitted field skipped: {type(e).__name__}: {e}")
-        rows["fitted"] = dict(skipped=f"{type(e).__name__}: {e}")
+        return fields, dict(skipped=f"{type(e).__name__}: {e}")
+    return fields, None
 
-    # Every render of the comparison interleaved with the bare march (a burst of load on
-    # the shared machine hits all of them), each the median of --repeats compiled calls.
+
+def field_renders(label, volume, fields, l_sh, env, cam, occ, args, img_dir, rows) -> dict:
+    """Every render of the comparison interleaved with the bare march (a burst of load on
+    the shared machine hits all of them), each the median of --repeats compiled calls;
+    their rows into ``rows``, the fused images returned (name -> image)."""
     fns = {"bare_march": lambda: render.bare_march(volume, cam, occupancy=occ)}
     for name, (field, _) in fields.items():
         for fused, key in ((True, name), (False, f"{name}_two_pass")):
@@ -164,14 +163,25 @@ def bench_scene(label, volume, args, img_dir):
                                         path="two_pass", max_rel_diff_vs_fused=diff)
     log("renders (interleaved): " + ", ".join(f"{k} {v.median_s:.3f} s"
                                               for k, v in times.items()))
+    return images
 
-    ti = render.transfer_images(volume, fields["dense"][0], cam, occupancy=occ)
-    l2 = lighting.project_sh(env2, bands)
+
+def relight_row(volume, dense, cam, occ, env2, args):
+    """`relight` of the dense field's transfer images under the second sky:
+    ``(transfer images, row)``."""
+    ti = render.transfer_images(volume, dense, cam, occupancy=occ)
+    l2 = lighting.project_sh(env2, args.bands)
     t = timed(lambda: render.relight(ti, l2, background=env2), max(args.repeats, REPEATS))
-    rows["relight"] = dict(**t.record("render_s"), timed_size=args.size,
-                           note="relight of the dense field's transfer images (P @ l + bg)")
+    row = dict(**t.record("render_s"), timed_size=args.size,
+               note="relight of the dense field's transfer images (P @ l + bg)")
     log(f"relight {t.median_s * 1e3:.2f} ms")
+    return ti, row
 
+
+def exact_renders(label, volume, l_sh, env, cam, occ, args, img_dir, rows, images):
+    """exact_sh and the reference, each rendered once; rows and images into ``rows``
+    and ``images``."""
+    bands = args.bands
     for name in ("exact_sh", "reference"):
         if name == "exact_sh":
             fn = lambda: render.render_image(  # noqa: E731
@@ -188,11 +198,10 @@ def bench_scene(label, volume, args, img_dir):
                                "first call less its compile time")
         save(img_dir, f"{label}_{name}_{args.size}", t.result)
         log(f"{name} {t.median_s:.2f} s at {args.size}^2")
-    ref = images["reference"]
-    for name, img in images.items():
-        if name != "reference":
-            rows[name]["vs_reference"] = metrics.image_error(img, ref)[0]
-            rows[name]["error_size"] = args.size
+
+
+def render_ratios(rows, fields) -> dict:
+    """The scene's ``ratios`` of render times (module docstring)."""
     t = {k: v["render_s"] for k, v in rows.items() if "render_s" in v}
     ratios = {}
     if "fitted" in t:
@@ -205,6 +214,30 @@ def bench_scene(label, volume, args, img_dir):
     for name in fields:
         ratios[f"{name}_two_pass_over_fused"] = t[f"{name}_two_pass"] / t[name]
     log("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
+    return ratios
+
+
+def bench_scene(label, volume, args, img_dir):
+    env, env2 = sky(), sky(sun_dir=(-0.7, -0.3, 0.4))
+    l_sh = lighting.project_sh(env, args.bands)
+    cam = camera(args.size)
+    occ = render.build_occupancy(volume)
+    rows = {}
+    log(f"\n== {label}: shape {volume.shape}, sigma_scale {float(volume.sigma_scale):.3g},"
+        f" occupied bricks {occ.occupied_fraction:.2f}, {args.size}^2 timed and scored")
+
+    fields, skipped = precompute_fields(volume, args)
+    if skipped is not None:
+        rows["fitted"] = skipped
+    images = field_renders(label, volume, fields, l_sh, env, cam, occ, args, img_dir, rows)
+    ti, rows["relight"] = relight_row(volume, fields["dense"][0], cam, occ, env2, args)
+    exact_renders(label, volume, l_sh, env, cam, occ, args, img_dir, rows, images)
+    ref = images["reference"]
+    for name, img in images.items():
+        if name != "reference":
+            rows[name]["vs_reference"] = metrics.image_error(img, ref)[0]
+            rows[name]["error_size"] = args.size
+    ratios = render_ratios(rows, fields)
     return dict(shape=list(volume.shape), sigma_scale=float(volume.sigma_scale),
                 samples=ti.samples, methods=rows, ratios=ratios)
 

@@ -58,15 +58,10 @@ def _models(volume):
     }
 
 
-def bench_scene(kind, res, counts, bands, tkw, n_probes, refine_cfg, log):
-    scene = shfit.make_scene(kind, res)
-    vol = scene.volume
-    test = S.density_samples(vol, n_probes, seed=12345)
-    test_v, t_probe = _timed(lambda: shfit.transfer_at(vol, test, bands, **tkw))
-    out = dict(scene=kind, resolution=res, occupied_fraction=vol.occupied_fraction(),
-               test_probes=n_probes, probe_transfer_s=t_probe, rows=[], adaptive={},
-               refine=[])
-    models = _models(vol)
+def baseline_rows(scene, kind, counts, bands, tkw, test, test_v, models, log) -> list:
+    """Every baseline strategy at every count and model: the held-out probe error and
+    the place / transfer / fit seconds."""
+    vol, rows = scene.volume, []
     for strategy in BASELINES:
         for n in counts:
             pts, t_place = _timed(lambda s=strategy, n=n: S.place_samples(
@@ -79,8 +74,14 @@ def bench_scene(kind, res, counts, bands, tkw, n_probes, refine_cfg, log):
                 err = field_rel_rms(field.eval(test), test_v)
                 row = dict(strategy=strategy, count=n, model=mname, rel_rms=err,
                            place_s=t_place, transfer_s=t_tr, fit_s=t_fit)
-                out["rows"].append(row)
+                rows.append(row)
                 log(f"  {kind:12s} {strategy:13s} {n:5d} {mname:8s} {err:.4f}")
+    return rows
+
+
+def adaptive_runs(out, vol, kind, counts, bands, tkw, n_probes, test, test_v, models, log):
+    """The adaptive strategy once per model to the largest count: its prefix's held-out
+    error at each count into ``out["rows"]``, its trajectories into ``out["adaptive"]``."""
     step = max(1, counts[0] // 2)
     for mname, fit in models.items():
         def quiet(p, v, f=fit):
@@ -105,8 +106,10 @@ def bench_scene(kind, res, counts, bands, tkw, n_probes, refine_cfg, log):
             wall_s=wall, transfer_s=r.transfer_s, fit_s=r.fit_s,
             initial=step, batch=step)
 
-    # refinement
-    rc = refine_cfg
+
+def refinement(vol, kind, test, rc, log) -> list:
+    """Refinement of a small isosurface set by each method, errors before/after on the
+    refinement probes and on the held-out probes."""
     pts0 = S.isosurface_samples(vol, rc["samples"], seed=0)
     pr = S.density_samples(vol, rc["probes"], seed=777)
     rtkw = dict(directions=rc["directions"])
@@ -120,6 +123,7 @@ def bench_scene(kind, res, counts, bands, tkw, n_probes, refine_cfg, log):
                                     (hi - lo) / 2, ridge=S.REFINE_RIDGE)
         return field_rel_rms(own.eval(test), test_r)
 
+    items = []
     for method, steps in rc["methods"].items():
         kw = dict(bands=rc["bands"], degree=rc["degree"], method=method, max_steps=steps,
                   transfer_kw=rtkw)
@@ -133,11 +137,26 @@ def bench_scene(kind, res, counts, bands, tkw, n_probes, refine_cfg, log):
                     num_steps=second.num_steps, run_s=second.wall_s,
                     compile_s=max(0.0, first.wall_s - second.wall_s),
                     held_out_before=held_out(pts0), held_out_after=held_out(second.points))
-        out["refine"].append(item)
+        items.append(item)
         log(f"  {kind:12s} refine {method:12s} {item['error_before']:.4f} ->"
             f" {item['error_after']:.4f} (held-out {item['held_out_before']:.4f} ->"
             f" {item['held_out_after']:.4f}) {item['result']} steps={item['num_steps']}"
             f" run {item['run_s']:.2f}s compile {item['compile_s']:.2f}s")
+    return items
+
+
+def bench_scene(kind, res, counts, bands, tkw, n_probes, refine_cfg, log):
+    scene = shfit.make_scene(kind, res)
+    vol = scene.volume
+    test = S.density_samples(vol, n_probes, seed=12345)
+    test_v, t_probe = _timed(lambda: shfit.transfer_at(vol, test, bands, **tkw))
+    out = dict(scene=kind, resolution=res, occupied_fraction=vol.occupied_fraction(),
+               test_probes=n_probes, probe_transfer_s=t_probe, rows=[], adaptive={},
+               refine=[])
+    models = _models(vol)
+    out["rows"] += baseline_rows(scene, kind, counts, bands, tkw, test, test_v, models, log)
+    adaptive_runs(out, vol, kind, counts, bands, tkw, n_probes, test, test_v, models, log)
+    out["refine"] += refinement(vol, kind, test, refine_cfg, log)
     return out
 
 

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -120,7 +121,20 @@ def references(vol, env, cam, ref_dirs, label):
                  pixel_average_s=tb.median_s, supersample=SUPERSAMPLE, directions=ref_dirs))
 
 
-def main(argv=None):
+class Plan(NamedTuple):
+    """A run's sizes: the image side, the Mitsuba variant, the reference's directions,
+    SH bands, the Mitsuba spp sweep and its converged count, timing repeats."""
+
+    size: int
+    variant: str
+    ref_dirs: int
+    bands: int
+    spps: list
+    spp_hi: int
+    repeats: int
+
+
+def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small smoke run")
     ap.add_argument("--size", type=int, default=None,
@@ -130,63 +144,56 @@ def main(argv=None):
                     help="Mitsuba variant (default llvm_ad_rgb when it works)")
     ap.add_argument("--out", default=None, help="results JSON (default"
                     " results/bench_vs_mitsuba.json; bench_vs_mitsuba_quick.json with --quick)")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def make_plan(args) -> Plan:
     quick = args.quick
-    machine = machine_facts()
-    size = args.size or (32 if quick else 64)
-    variant = args.variant or mitsuba_variant()
-    ref_dirs = 128 if quick else 512
-    bands = 4
-    spps = [1, 2, 4, 8, 16, 32, 64] if quick else [1, 2, 4, 8, 16, 32, 64, 128, 256, 512]
-    spp_hi = 256 if quick else 2048
-    repeats = 2 if quick else REPEATS
+    return Plan(
+        size=args.size or (32 if quick else 64),
+        variant=args.variant or mitsuba_variant(),
+        ref_dirs=128 if quick else 512,
+        bands=4,
+        spps=[1, 2, 4, 8, 16, 32, 64] if quick else [1, 2, 4, 8, 16, 32, 64, 128, 256, 512],
+        spp_hi=256 if quick else 2048,
+        repeats=2 if quick else REPEATS)
 
-    name, vol = build_scene(quick, args.res)
-    env, env2 = skies(32 if quick else 64)
-    cam = Camera((0.0, -4.2, 0.2), (0.0, 0.0, 0.0), fov=40.0, width=size, height=size)
-    occ = build_occupancy(vol)
-    log(f"scene {name} {vol.shape}, image {size}^2 (timed and scored), Mitsuba {variant}")
-    out = {"scene": {"name": name, "shape": list(vol.shape),
-                     "sigma_scale": float(vol.sigma_scale),
-                     "occupied_fraction": vol.occupied_fraction()},
-           "image": [size, size], "timed_size": size, "error_size": size,
-           "mitsuba_variant": variant, "dtype": "float32", "machine": machine,
-           "quick": quick, "reference_directions": ref_dirs, "bands": bands,
-           "scoring": ("ours (pixel-centre rays) against our reference at pixel centres; "
-                       "Mitsuba (box-filtered film) against our reference averaged over "
-                       f"each pixel ({SUPERSAMPLE}x{SUPERSAMPLE} sub-pixels); same size "
-                       "for times and errors")}
 
-    ref, ref_box, rfacts = references(vol, env, cam, ref_dirs, "sky 1")
-    out["references"] = {"sky1": rfacts}
+def header(name, vol, plan: Plan, machine, quick) -> dict:
+    """The results' scene, image and scoring facts (the JSON's first keys)."""
+    size = plan.size
+    return {"scene": {"name": name, "shape": list(vol.shape),
+                      "sigma_scale": float(vol.sigma_scale),
+                      "occupied_fraction": vol.occupied_fraction()},
+            "image": [size, size], "timed_size": size, "error_size": size,
+            "mitsuba_variant": plan.variant, "dtype": "float32", "machine": machine,
+            "quick": quick, "reference_directions": plan.ref_dirs, "bands": plan.bands,
+            "scoring": ("ours (pixel-centre rays) against our reference at pixel centres; "
+                        "Mitsuba (box-filtered film) against our reference averaged over "
+                        f"each pixel ({SUPERSAMPLE}x{SUPERSAMPLE} sub-pixels); same size "
+                        "for times and errors")}
 
-    # Mitsuba's own converged image against both pixel definitions.
-    sm.set_variant(variant)
-    hi = sm.render_mitsuba(vol, env, cam, spp=spp_hi, seed=12345, variant=variant)
-    out["pixel_definition"] = {
-        "mitsuba_spp": spp_hi, "vs_pixel_average": image_error(hi, ref_box),
-        "vs_pixel_centre": image_error(hi, ref),
-        "pixel_average_vs_centre": image_error(ref_box, ref)}
-    pdx = out["pixel_definition"]
-    log(f"Mitsuba {spp_hi} spp: FLIP {pdx['vs_pixel_average']['flip']:.4f} vs the pixel "
+
+def pixel_definition(vol, env, cam, plan: Plan, ref, ref_box) -> dict:
+    """Mitsuba's own converged image against both pixel definitions."""
+    sm.set_variant(plan.variant)
+    hi = sm.render_mitsuba(vol, env, cam, spp=plan.spp_hi, seed=12345, variant=plan.variant)
+    pdx = {"mitsuba_spp": plan.spp_hi, "vs_pixel_average": image_error(hi, ref_box),
+           "vs_pixel_centre": image_error(hi, ref),
+           "pixel_average_vs_centre": image_error(ref_box, ref)}
+    log(f"Mitsuba {plan.spp_hi} spp: FLIP {pdx['vs_pixel_average']['flip']:.4f} vs the pixel "
         f"average, {pdx['vs_pixel_centre']['flip']:.4f} vs pixel centres")
+    return pdx
 
-    sweep1 = mitsuba_sweep(vol, env, cam, ref_box, spps, variant=variant)
-    out["mitsuba"] = public_sweep(sweep1)
 
-    # Our methods (precompute once each; renders interleaved with the bare march).
-    methods = {"reference": {"render_s": rfacts["centre_s"], "repeats": 0,
-                             "compile_s": rfacts["centre_compile_s"], "precompute_s": 0.0}}
-    t = timed(lambda: render_exact_sh(vol, env, cam, bands, directions=256, occupancy=occ),
-              0)
-    methods["exact_sh"] = {"precompute_s": 0.0, **t.record("render_s")}
-    imgs = {"exact_sh": t.result}
-    fields = {}
+def precompute_fields(vol, bands, quick):
+    """The dense grid and the local fit, each built once: ``(facts, fields)``."""
+    facts, fields = {}, {}
     dres = 24 if quick else 40
     t = timed(lambda: dense_field(vol, dres, bands), 0)
     fields["dense"] = t.result
-    methods["dense"] = {"precompute_s": t.median_s, "precompute_compile_s": t.compile_s,
-                        "resolution": dres, "storage_bytes": int(t.result.storage_bytes)}
+    facts["dense"] = {"precompute_s": t.median_s, "precompute_compile_s": t.compile_s,
+                      "resolution": dres, "storage_bytes": int(t.result.storage_bytes)}
     n = 400 if quick else 2000
 
     def fit():
@@ -195,13 +202,28 @@ def main(argv=None):
 
     t = timed(fit, 0)
     fields["local_fit"] = t.result
-    methods["local_fit"] = {"precompute_s": t.median_s, "precompute_compile_s": t.compile_s,
-                            "samples": n, "storage_bytes": int(t.result.storage_bytes)}
+    facts["local_fit"] = {"precompute_s": t.median_s, "precompute_compile_s": t.compile_s,
+                          "samples": n, "storage_bytes": int(t.result.storage_bytes)}
+    return facts, fields
+
+
+def our_methods(vol, env, cam, occ, plan: Plan, rfacts, ref, quick):
+    """Our methods against our reference (precompute once each; renders interleaved
+    with the bare march): ``(methods, fields)``."""
+    bands = plan.bands
+    methods = {"reference": {"render_s": rfacts["centre_s"], "repeats": 0,
+                             "compile_s": rfacts["centre_compile_s"], "precompute_s": 0.0}}
+    t = timed(lambda: render_exact_sh(vol, env, cam, bands, directions=256, occupancy=occ),
+              0)
+    methods["exact_sh"] = {"precompute_s": 0.0, **t.record("render_s")}
+    imgs = {"exact_sh": t.result}
+    facts, fields = precompute_fields(vol, bands, quick)
+    methods.update(facts)
     l1 = project_sh(env, bands)
     fns = {"bare_march": lambda: bare_march(vol, cam, occupancy=occ)}
     for k, f in fields.items():
         fns[k] = lambda f=f: render_image(vol, f, l1, cam, background=env, occupancy=occ)
-    times = interleaved(fns, repeats)
+    times = interleaved(fns, plan.repeats)
     methods["bare_march"] = times["bare_march"].record("render_s")
     for k in fields:
         methods[k].update(times[k].record("render_s"))
@@ -210,49 +232,89 @@ def main(argv=None):
     for k, im in imgs.items():
         methods[k]["vs_reference"] = image_error(im, ref)
     for m in methods.values():
-        m.update(timed_size=size, error_size=size if "vs_reference" in m else None)
-    out["methods"] = methods
+        m.update(timed_size=plan.size, error_size=plan.size if "vs_reference" in m else None)
+    return methods, fields
 
-    # New view: Mitsuba at each method's FLIP against the method's render.
-    out["new_view"] = {}
+
+def new_view(sweep1, vol, env, cam, ref_box, methods, fields, repeats) -> dict:
+    """Mitsuba at each method's FLIP against the method's render."""
+    out = {}
     for k in fields:
         target = methods[k]["vs_reference"]["flip"]
         m = mitsuba_match(sweep1, vol, env, cam, ref_box, target, repeats=repeats)
         m["ours_render_s"] = methods[k]["render_s"]
         m["mitsuba_over_ours"] = ratio(m.get("render_s"), methods[k]["render_s"])
-        out["new_view"][k] = m
+        out[k] = m
     for k, m in methods.items():
         log(f"{k:10s} precompute {m.get('precompute_s') or 0:.2f} s render "
             f"{m['render_s']:.3f} s" + (f" FLIP {m['vs_reference']['flip']:.4f}"
                                        if "vs_reference" in m else ""))
+    return out
 
-    # Relighting to the second sky.
-    ref2, ref2_box, rfacts2 = references(vol, env2, cam, ref_dirs, "sky 2")
+
+def relight_one(k, f, vol, env2, cam, occ, l2, ref2, ref2_box, sweep2, plan: Plan) -> dict:
+    """One field's transfer images, relit to the second sky, against Mitsuba there."""
+    repeats = plan.repeats
+    tt = timed(lambda f=f: transfer_images(vol, f, cam, occupancy=occ), repeats)
+    ti = tt.result
+    tr = timed(lambda ti=ti: relight(ti, l2, background=env2), max(repeats, REPEATS))
+    e = image_error(tr.result, ref2)
+    m = mitsuba_match(sweep2, vol, env2, cam, ref2_box, e["flip"], repeats=repeats)
+    ms = m.get("render_s")
+    rel = dict(timed_size=plan.size, error_size=plan.size,
+               transfer_images=tt.record("transfer_images_s"),
+               relight=tr.record("relight_s"), relit_vs_reference=e, mitsuba=m,
+               mitsuba_over_relight=ratio(ms, tr.median_s),
+               mitsuba_over_transfer_plus_relight=ratio(ms, tt.median_s + tr.median_s))
+    if ms is not None and ms > tr.median_s:
+        rel["break_even_relights"] = tt.median_s / (ms - tr.median_s)
+    log(f"relight {k}: transfer images {tt.median_s:.3f} s, relight "
+        f"{tr.median_s * 1e3:.2f} ms, FLIP {e['flip']:.4f}; Mitsuba "
+        + (f"{ms:.3f} s (x{rel['mitsuba_over_relight']:.0f} relight; break-even "
+           f"{rel.get('break_even_relights', float('nan')):.2f} relights)"
+           if ms is not None else m.get("note", "")))
+    return rel
+
+
+def relighting(out, vol, env2, cam, occ, fields, plan: Plan):
+    """Relighting to the second sky: its references, Mitsuba's sweep there and each
+    field's relight, into ``out``."""
+    ref2, ref2_box, rfacts2 = references(vol, env2, cam, plan.ref_dirs, "sky 2")
     out["references"]["sky2"] = rfacts2
-    sweep2 = mitsuba_sweep(vol, env2, cam, ref2_box, spps, variant=variant, seed0=50)
+    sweep2 = mitsuba_sweep(vol, env2, cam, ref2_box, plan.spps, variant=plan.variant,
+                           seed0=50)
     out["relight_mitsuba_sweep"] = public_sweep(sweep2)
-    l2 = project_sh(env2, bands)
+    l2 = project_sh(env2, plan.bands)
     out["relight"] = {}
     for k, f in fields.items():
-        tt = timed(lambda f=f: transfer_images(vol, f, cam, occupancy=occ), repeats)
-        ti = tt.result
-        tr = timed(lambda ti=ti: relight(ti, l2, background=env2), max(repeats, REPEATS))
-        e = image_error(tr.result, ref2)
-        m = mitsuba_match(sweep2, vol, env2, cam, ref2_box, e["flip"], repeats=repeats)
-        ms = m.get("render_s")
-        rel = dict(timed_size=size, error_size=size,
-                   transfer_images=tt.record("transfer_images_s"),
-                   relight=tr.record("relight_s"), relit_vs_reference=e, mitsuba=m,
-                   mitsuba_over_relight=ratio(ms, tr.median_s),
-                   mitsuba_over_transfer_plus_relight=ratio(ms, tt.median_s + tr.median_s))
-        if ms is not None and ms > tr.median_s:
-            rel["break_even_relights"] = tt.median_s / (ms - tr.median_s)
-        out["relight"][k] = rel
-        log(f"relight {k}: transfer images {tt.median_s:.3f} s, relight "
-            f"{tr.median_s * 1e3:.2f} ms, FLIP {e['flip']:.4f}; Mitsuba "
-            + (f"{ms:.3f} s (x{rel['mitsuba_over_relight']:.0f} relight; break-even "
-               f"{rel.get('break_even_relights', float('nan')):.2f} relights)"
-               if ms is not None else m.get("note", "")))
+        out["relight"][k] = relight_one(k, f, vol, env2, cam, occ, l2, ref2, ref2_box,
+                                        sweep2, plan)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    quick = args.quick
+    machine = machine_facts()
+    plan = make_plan(args)
+    size = plan.size
+
+    name, vol = build_scene(quick, args.res)
+    env, env2 = skies(32 if quick else 64)
+    cam = Camera((0.0, -4.2, 0.2), (0.0, 0.0, 0.0), fov=40.0, width=size, height=size)
+    occ = build_occupancy(vol)
+    log(f"scene {name} {vol.shape}, image {size}^2 (timed and scored), Mitsuba "
+        f"{plan.variant}")
+    out = header(name, vol, plan, machine, quick)
+
+    ref, ref_box, rfacts = references(vol, env, cam, plan.ref_dirs, "sky 1")
+    out["references"] = {"sky1": rfacts}
+    out["pixel_definition"] = pixel_definition(vol, env, cam, plan, ref, ref_box)
+    sweep1 = mitsuba_sweep(vol, env, cam, ref_box, plan.spps, variant=plan.variant)
+    out["mitsuba"] = public_sweep(sweep1)
+    methods, fields = our_methods(vol, env, cam, occ, plan, rfacts, ref, quick)
+    out["methods"] = methods
+    out["new_view"] = new_view(sweep1, vol, env, cam, ref_box, methods, fields, plan.repeats)
+    relighting(out, vol, env2, cam, occ, fields, plan)
 
     path = Path(args.out) if args.out else results_path("bench_vs_mitsuba", quick)
     finish_facts(machine)

@@ -28,8 +28,9 @@ __all__ = [
 ]
 
 #: Default march step, in voxels of the smallest voxel edge: half a voxel (the shadow
-#: march's measured error at this step is 0.02%, `shfit.transport.visibility`; the camera march
-#: is second order in it, `shfit.render.image`).
+#: march's error at this step is negligible beside the directions', `shfit.transport.visibility`
+#: and experiments/results/bench_visibility.json, ``convergence``; the camera march is second
+#: order in it, `shfit.render.image`).
 DEFAULT_STEP_VOXELS = 0.5
 
 
@@ -226,13 +227,12 @@ def trilinear(grid: Array, bbox_min: Float[Array, "3"],
     neighbour past the last centre reads the clamped one: its stride is zero).
     ``one_gather`` (static) changes only how the corners are fetched, not the values:
     ``False`` (default) eight gathers of ``(P, *R)``, ``True`` one gather of
-    ``(P, 8, *R)``. Measured on the 2-core CPU (CPU time; 200k points on a 64^3 density
-    or a 32^3 x 9 grid; 128^2 render of `shfit.scene.scenes.sphere_cloud` (64)): outside
-    loops eight gathers are as fast as the former 3-D indexing and one gather is
-    1.4-1.8x slower; inside the fused march's ``while_loop`` (`shfit.transport.march`,
-    `shfit.render.shading`) XLA:CPU fuses the one gather into its consumer and eight are 1.6x
-    slower, so the march passes ``one_gather=True``. The gradient in the density is a
-    flat scatter-add (1.2x faster than 3-D indexing with eight gathers, 2x with one).
+    ``(P, 8, *R)``. On XLA:CPU, outside loops the eight gathers are the faster (the one
+    row gather lowers to a generic gather); inside the fused march's ``while_loop``
+    (`shfit.transport.march`, `shfit.render.shading`) XLA:CPU fuses the one gather into its
+    consumer and the eight are the slower, so the march passes ``one_gather=True`` (timed
+    by hand; no committed result holds the comparison). The gradient in the density is a
+    flat scatter-add.
     """
     grid, points = jnp.asarray(grid), jnp.asarray(points)
     nx, ny, nz = grid.shape[:3]

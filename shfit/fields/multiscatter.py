@@ -42,11 +42,11 @@ isotropic render (`ms_image`) when ``g != 0``. The bounce count ``N`` counts the
 medium's isotropic events (the forward transfer, with any number of forward events, is
 part of bounce 2), so a truncated ``N`` holds some paths with more than ``N`` true HG
 events: against Mitsuba's ``max_depth = N + 1`` this is part of the approximation's
-measured error (below). At ``g = 0``, ``f = 0``: the reduced medium is the medium,
+error (below). At ``g = 0``, ``f = 0``: the reduced medium is the medium,
 ``forward`` vanishes and the result is the isotropic one above exactly. For ``g < 0`` a
 negative forward peak would make ``p`` negative, so ``f = max(g, 0) = 0``: bounces
 ``2..N`` with the isotropic phase in the medium as it is (a stated approximation,
-measured below).
+its error below).
 
 **The sweep** (`bounce`). For each direction of a sphere rule (the dense grid's
 directions and weights), the inner integral ``I(x) = ∫_0^Δ e^{-τ(s)} σ_s t^{(n)}(x + sω)
@@ -68,41 +68,38 @@ does.
 Scalar albedo only (an RGB albedo would make every bounce's transfer a ``(K, 3)``
 matrix per node).
 
-**Measured** (2-core CPU shared at load ~10, float32; tests/interop/test_mitsuba.py for the
-agreement). A bounce of the 24^3 Gaussian blob with 16 SH + 1 sun channels over 128
-directions takes 0.2-0.5 s after a 12 s compile; 32^3 x 17 channels x 256 directions
-3.9 s. At albedo 0.99 under the sky and a direct sun, the image of N bounces differs
-from that of 8 by 20% (N = 1, single scattering), 11%, 6.7%, 4.0%, 2.4%, 1.3%, 0.5%
-(N = 7) of the mean radiance over the blob (mean absolute difference; measured with
-the source taken linear in distance, before the ``τ``-linear form moved the blob's
-bounce light by under 4%: `experiments/bench_bounces.py` has both clouds' figures with
-it). With ``g > 0``
+**Cost and accuracy** (committed results, cited here rather than copied). With ``g > 0``
 a run pays two dense sweeps (``t`` and ``t*``) before the bounces and one more render
-pass (the diffuse part's isotropic one).
+pass (the diffuse part's isotropic one). The seed's and each bounce's time, and how the
+image of ``N`` bounces approaches the converged count (albedo 0.99, sky and direct sun,
+the default scene and the Disney cloud, ``g`` = 0 and 0.6):
+experiments/results/bench_bounces.json (and .md), written by `experiments/bench_bounces.py`.
 
-Against Mitsuba 3 ``volpath`` (``max_depth = N + 1``, 16 seeds x 256 spp,
-`experiments/mitsuba_allowances.py`; 16^3 volumes on a 16^3 grid of 64 directions, 16^2
-pixels, albedo 0.99, sky and direct sun; the summed difference over the covered pixels
-as a fraction of our bounces' light, Mitsuba's standard error 0.2-0.4% of it).
-Isotropic: N = 2 Gaussian blob -0.8%, sphere_cloud -3.6%, Disney cloud -4.2%; N = 8
--2.2%, -4.1%, -3.0%. With the source ``σ_s t`` sampled at the nodes and taken linear in
-distance (the sweep before, b1a37be) the clouds' N = 2 (procedural / Disney) was
--39% / -11% at a 16^3 grid, -10% / -6.8% at 24^3, -6.7% / -5.3% at 32^3 (first order);
-with ``τ``-linear transfer -3.6% / -4.2%, -4.0% / -4.2%, -3.6% / -4.1%: what remains
-does not shrink with the grid spacing (`experiments/mitsuba_allowances.py --scenes
-sphere_cloud,wdas_cloud --g 0 --bounces 2 --grid N`; the old sweep with ``PYTHONPATH``
-at a worktree of b1a37be). On the homogeneous ball (optically thin per cell,
-tests/fields/test_multiscatter.py) the ``τ``-linear form is 2 points worse than the
-distance-linear one at 16^3 (max 7.3% against 4.9%), both converging (2.3% / 1.5% at
-32^3). HG g = 0.6 by the similarity relation, N = 8: -14.8% (blob), +4.1%
-(sphere_cloud), -0.5% (Disney cloud); N = 2: +35%, +53%, +51% (unchanged by the
-sweep's form: it is the approximation's). At small N the approximation is too bright
-because N counts the reduced medium's isotropic events (the forward part and the
-reduced legs carry paths of more true events than ``max_depth`` allows); by N = 8 that
-is gone and what remains is the similarity relation's own error. HG g = -0.3 (bounces
-2..N isotropic, single scattering exact HG): +6.5%, +6.8%, +2.5% at N = 2 and +6.5%,
-+6.3%, +6.7% at N = 8 (the backward phase sends less light deeper than the isotropic
-one assumes).
+Against Mitsuba 3 ``volpath`` (``max_depth = N + 1``):
+experiments/results/mitsuba_allowances.json, written by `experiments/mitsuba_allowances.py`
+(16 seeds x 256 spp; 16^3 volumes, the Gaussian blob, sphere_cloud and the Disney cloud,
+on a 16^3 grid of 64 directions, 16^2 pixels, albedo 0.99, sky and direct sun;
+``global``: the summed difference over the covered pixels, ours minus Mitsuba, as a
+fraction of our bounces' light, ``global_se`` its standard error), ``g`` = 0, 0.6 and
+-0.3 at ``N`` = 2 and 8; the tests' allowances taken from it are `shfit.testing`'s
+(tests/interop/test_mitsuba.py). In words:
+
+- Isotropic: what remains is the grid's own error. With the source ``σ_s t`` sampled
+  at the nodes and taken linear in distance (the sweep before b1a37be) the clouds' error
+  at ``N = 2`` was first order in the grid spacing; with ``τ``-linear transfer it does
+  not shrink with the spacing (the same rows at 24^3 and 32^3 grids:
+  experiments/results/mitsuba_allowances_grid24.json, ``_grid32.json``, from
+  ``--scenes sphere_cloud,wdas_cloud --g 0 --bounces 2 --grid N``). On the homogeneous
+  ball (optically thin per cell, tests/fields/test_multiscatter.py) the ``τ``-linear
+  form is a little worse than the distance-linear one at 16^3, both converging.
+- HG ``g = 0.6`` by the similarity relation: too bright at small ``N`` (unchanged by the
+  sweep's form: it is the approximation's), because ``N`` counts the reduced medium's
+  isotropic events (the forward part and the reduced legs carry paths of more true
+  events than ``max_depth`` allows); by ``N = 8`` that is gone and what remains is the
+  similarity relation's own error.
+- HG ``g = -0.3`` (bounces 2..N isotropic, single scattering exact HG): too bright at
+  both ``N`` (the backward phase sends less light deeper than the isotropic one
+  assumes).
 """
 
 from __future__ import annotations

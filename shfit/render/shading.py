@@ -233,9 +233,10 @@ def two_pass_by_default(field) -> bool:
     """Fields that trace but cost more in-line than packed. The fused loop evaluates
     every lane of a chunk at every step with any ``w > 0``, not only the samples with
     ``w > 0``, which pays only when a lookup costs about as much as a march step:
-    `shfit.fields.poly.MLS` searches all its samples per query (measured 3x slower fused at
-    64x64) and `shfit.fields.poly.LocalPoly` blends 8 cells' polynomials (2x slower fused in
-    experiments/bench_render.py --quick)."""
+    `shfit.fields.poly.MLS` searches all its samples per query and
+    `shfit.fields.poly.LocalPoly` blends 8 cells' polynomials, both slower fused
+    (LocalPoly's two paths side by side: experiments/results/bench_render.json, each
+    scene's ``local`` against ``local_two_pass``)."""
     return isinstance(field, MLS | LocalPoly | OctreePoly)  # OctreePoly: as LocalPoly
 
 

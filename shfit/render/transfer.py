@@ -16,9 +16,10 @@ field can ring below zero. `compose` and `compose_lit` (so `relight`, and every
 `shfit.render.image.render_image` path) clamp each pixel's in-scattered radiance (sky plus
 sun, per channel) at 0 before the background is added: moving a negative estimate of
 a non-negative value to 0 can only shrink its error. The transfer images themselves
-stay unclamped (linear in the light). A clamp per march sample instead was measured
-worse (Disney cloud, local model, 48x48: FLIP 0.0310 unclamped, 0.0334 clamped per
-sample): it drops the negative half of a zero-mean ringing error along the ray.
+stay unclamped (linear in the light; tests/render/test_positivity.py checks both). A
+clamp per march sample instead was worse (FLIP on the Disney cloud with the local model;
+not a committed result): it drops the negative half of a zero-mean ringing error along
+the ray.
 
 *Two passes* (`packed_transfer_images`: `shfit.fields.base.Exact`, `shfit.fields.poly.MLS`,
 `shfit.fields.poly.LocalPoly`, the reference, or ``fused=False``). Pass 1

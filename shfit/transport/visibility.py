@@ -33,12 +33,11 @@ never leaves the box, so the outside-zero rule is implicit).
   independent of ``chunk`` and ``block``.
 
 Density comes from an edge-padded flat copy of the grid with int32 offsets (eight
-scalar gathers per lookup: on XLA:CPU this beats a corner-packed ``(N, 8)`` row
-gather, which lowers to a slow generic gather; measured in
-experiments/bench_visibility.py). The cutoff and the skip flag are traced (changing
-them does not recompile); the box is read with ``float`` only for the default step
-and the plain march's trip count, so both entry points run inside ``jax.jit`` with
-a traced volume (differentiating there needs a static ``max_steps``).
+scalar gathers per lookup: on XLA:CPU a corner-packed ``(N, 8)`` row gather lowers to a
+slow generic gather, as `shfit.core.volume.trilinear` says). The cutoff and the skip flag
+are traced (changing them does not recompile); the box is read with ``float`` only for
+the default step and the plain march's trip count, so both entry points run inside
+``jax.jit`` with a traced volume (differentiating there needs a static ``max_steps``).
 
 **Differentiation.** The fast march is wrapped in a ``jax.custom_jvp`` whose tangent
 is the JVP of a plain fixed-trip ``fori_loop`` march of the same scheme over the
@@ -49,14 +48,13 @@ in the points and in the density. Where the fast march terminated, ``tau = inf``
 ``-V dtau`` with ``V < exp(-cutoff)``). Reverse mode stores the fixed march's
 residuals: keep the point count modest when you take gradients.
 
-**Defaults** (measured by `experiments/bench_visibility.py`, ``convergence``:
-``sphere_cloud`` 64^3, 4 bands, 128 points uniform in the box, relative RMS of ``t``).
-Against 4096 directions at the default step, Fibonacci rules of 64 / 128 / 256 / 512 /
-1024 directions err by 4.9% / 2.2% / 1.0% / 0.49% / 0.17% (about ``1/n``); against a
-1/8-voxel step at 256 directions, steps of 2 / 1 / 0.5 / 0.25 voxels err by
-0.28% / 0.063% / 0.016% / 0.003% (second order). So ``directions=256`` (1%) and
-``step`` = half a voxel (0.02%, negligible beside the directions) are the defaults:
-`DEFAULT_DIRECTIONS`, `DEFAULT_STEP_VOXELS`.
+**Defaults** (experiments/results/bench_visibility.json, ``convergence``, written by
+`experiments/bench_visibility.py`: ``sphere_cloud`` 64^3, 4 bands, 128 points uniform in
+the box, relative RMS of ``t``; ``by_directions`` against 4096 directions at the default
+step, ``by_step`` against a 1/8-voxel step at 256 directions). The error of a Fibonacci
+rule falls about as ``1/n`` in its directions, that of the step at second order, so
+``directions=256`` and ``step`` = half a voxel (its error negligible beside the
+directions') are the defaults: `DEFAULT_DIRECTIONS`, `DEFAULT_STEP_VOXELS`.
 
 **Lookup count** (the benchmark's unit): one trilinear density lookup per marched
 midpoint: ``Σ_rays ceil(len_inside_box / h)`` for the plain march (`count_lookups`),
@@ -108,7 +106,7 @@ __all__ = [
 ]
 
 #: Default number of directions for `transfer_at` (spherical Fibonacci); see the
-#: module docstring for the measured error.
+#: module docstring for where its error is recorded.
 DEFAULT_DIRECTIONS = 256
 #: Points per chunk (static): a chunk makes ``chunk * directions`` rays, the work queue
 #: of the lanes.

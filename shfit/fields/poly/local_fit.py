@@ -104,8 +104,9 @@ def _batched_solve_jit(A, B, ridge, limit):
 
 #: Rounds of condition-driven borrowing in `fit_local` (each doubles the samples an
 #: ill-conditioned cell borrows): 4 rounds reach 16x ``min_samples``, 320 samples at
-#: degree 2; on the default scene (2000 density samples) every cell is below
-#: `COND_LIMIT_F32` after at most 3 rounds.
+#: degree 2, a round to spare on the default scene (2000 density samples), where every
+#: cell ends below `COND_LIMIT_F32` before the last (tests/fields/test_poly.py,
+#: ``test_local_borrows_until_well_conditioned``, checks that the rounds get there).
 BORROW_ROUNDS = 4
 
 
@@ -389,8 +390,8 @@ def fit_local(points: ArrayLike, values: ArrayLike, *,
             block: the graded basis is nested).
         overlap: support half-width in cells, in ``[1, 1.5]`` (1, the default, is the
             blending weight's own support; 1.5 is the most the 27-cell assembly
-            reaches). On sphere_cloud 48^3 with 4000 samples 1.0 and 1.25 tie at 16
-            cells and 1.0 wins at 8 (experiments/bench_fit.py).
+            reaches). On sphere_cloud a wider support fitted no better than 1.0 (an
+            uncommitted comparison; `experiments/bench_fit.py` does not vary ``overlap``).
         occupancy: optional `Volume`; cells are created where its density is positive.
         basis: local basis (``"legendre"`` or ``"monomial"``, both well conditioned on
             ``[-1, 1]``).

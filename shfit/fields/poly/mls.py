@@ -43,7 +43,7 @@ def _mls_chunk(q, samples, values, k, degree, margin, ridge, limit, with_cond=Fa
     d2 = (jnp.sum(q * q, -1)[:, None] - 2.0 * q @ samples.T
           + jnp.sum(samples * samples, -1)[None, :])
     # The barrier stops XLA:CPU from fusing the (Q, n) distance computation into the
-    # consumers of top_k's outputs (measured 10x slower without it).
+    # consumers of top_k's outputs (far slower without it; timed by hand, not committed).
     neg, idx = jax.lax.optimization_barrier(jax.lax.top_k(-d2, k))  # (Q, k), nearest first
     h = margin * jnp.sqrt(jnp.maximum(-neg[:, -1], 0.0))
     h = jnp.maximum(h, jnp.finfo(q.dtype).eps)
