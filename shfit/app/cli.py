@@ -7,7 +7,12 @@
 ``shfit ablate CONFIG [--sweep section.key=v1,v2,... ...] [--out DIR] [--set ...]``
     The product of the sweeps (from the flags, else the config's ``[ablate] sweep``
     table), one ``DIR/results.jsonl`` line per finished run, resumable; then plots in
-    ``DIR/plots/``.
+    ``DIR/plots/``. ``--shard I/N`` runs only the I-th of N interleaved slices (I from 1;
+    default ``DIR`` ``runs/<config>_ablate_<I>of<N>``), ``--cache DIR`` puts the work
+    the slices share (default ``DIR/cache``) in a folder they can all reach.
+``shfit ablate --merge OUT DIR...``
+    Join the slices' ``results.jsonl`` into ``OUT`` in the unsharded order (refusing
+    slices of different ablations), then redraw the plots (`shfit.app.ablation`).
 
 ``shfit view RUN_DIR [--out FILE.html] [--method NAME]``
     The run's relighting page (`shfit.app.viewer.write_viewer`): one self-contained HTML
@@ -41,7 +46,7 @@ import sys
 import traceback
 
 from shfit import __version__
-from shfit.app.ablation import parse_sweeps, run_ablation
+from shfit.app.ablation import merge_ablations, parse_shard, parse_sweeps, run_ablation
 from shfit.app.config import ConfigError, load_config
 from shfit.app.jaxcache import enable_compilation_cache
 from shfit.app.run import ExperimentError, run_experiment
@@ -77,13 +82,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bars")
 
     a = sub.add_parser("ablate", help="run the product of parameter sweeps, resumably")
-    a.add_argument("config", help="TOML config")
+    a.add_argument("config", nargs="?", default=None,
+                   help="TOML config (none with --merge)")
     a.add_argument("--sweep", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
                    help="a swept key and its values (repeatable; the product is run)")
     a.add_argument("--out", default=None, help="output folder (default: runs/<config>_ablate)")
     a.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE", help="override a config key (repeatable)")
     a.add_argument("--quiet", action="store_true", help="no progress bars")
+    a.add_argument("--shard", default=None, metavar="I/N",
+                   help="run only the I-th of N interleaved slices of the sweep (I from 1)")
+    a.add_argument("--cache", default=None, metavar="DIR",
+                   help="cache of the work that no swept key changes, shareable by the"
+                        " slices (default: OUT/cache)")
+    a.add_argument("--merge", nargs="+", default=None, metavar=("OUT", "DIR"),
+                   help="join the results.jsonl of the slice folders DIR... into OUT and"
+                        " redraw the plots (no CONFIG)")
     inv = sub.add_parser("invert", help="recover the light or the density from target images")
     inv.add_argument("config", help="TOML config with an [inverse] section")
     inv.add_argument("--out", default=None, help="output folder (default: runs/<config>_invert)")
@@ -120,6 +134,27 @@ def _one_line(e: BaseException) -> str:
     return text
 
 
+def _ablate(parser: argparse.ArgumentParser, args) -> None:
+    """``shfit ablate``: a sweep or one slice of it, or ``--merge OUT DIR...``."""
+    if args.merge is not None:
+        given = [name for name, v in (("CONFIG", args.config), ("--sweep", args.sweep),
+                                      ("--set", args.overrides), ("--out", args.out),
+                                      ("--shard", args.shard), ("--cache", args.cache)) if v]
+        if given:
+            parser.error(f"ablate --merge OUT DIR... takes no {', '.join(given)}")
+        merge_ablations(args.merge[0], args.merge[1:], echo=True)
+        return
+    if args.config is None:
+        parser.error("the following arguments are required: config")
+    shard = None if args.shard is None else parse_shard(args.shard)
+    cfg = load_config(args.config, args.overrides)
+    sweeps = parse_sweeps(args.sweep) if args.sweep else dict(cfg.ablate.sweep)
+    suffix = "_ablate" if shard is None else f"_ablate_{shard[0]}of{shard[1]}"
+    out = args.out or _default_out(args.config, suffix)
+    run_ablation(cfg, sweeps, out, shard=shard, cache_dir=args.cache,
+                 progress=not args.quiet, echo=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -142,10 +177,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = load_config(args.config, args.overrides)
             run_invert(cfg, args.out or _default_out(args.config, "_invert"), echo=True)
         elif args.command == "ablate":
-            cfg = load_config(args.config, args.overrides)
-            sweeps = parse_sweeps(args.sweep) if args.sweep else dict(cfg.ablate.sweep)
-            out = args.out or _default_out(args.config, "_ablate")
-            run_ablation(cfg, sweeps, out, progress=not args.quiet, echo=True)
+            _ablate(parser, args)
         elif args.command == "view":
             print(f"wrote {write_viewer(args.run_dir, args.out, args.method)}")
         elif args.command == "info":
