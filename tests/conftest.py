@@ -10,7 +10,7 @@ Run-time shape/type checking of annotated signatures is opt-in, not on by defaul
 ``python -m pytest --jaxtyping-packages=shfit,beartype.beartype tests/...`` installs
 jaxtyping's import hook with beartype over every ``shfit`` module. It is not in
 pyproject's ``addopts`` because it costs CPU (measured 2-core CPU, load 6-9: user time
-of tests/test_fit.py 57 s -> 69 s, of the four io test files 6.2 s -> 10.7 s) and has
+of tests/fields/test_poly.py 57 s -> 69 s, of the four io test files 6.2 s -> 10.7 s) and has
 not been run over the whole suite.
 """
 

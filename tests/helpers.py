@@ -224,6 +224,19 @@ def standin_fit(degree: int, ridge: float = 1e-8):
     return fit
 
 
+#: The adaptive placement run shared by tests/sampling (test_adaptive, test_sampling):
+#: one volume (`small_cloud`), 128 probes, 16 directions, rounds of 8 samples from 8 to
+#: `ADAPTIVE_COUNT` (the last round cut to the budget), so every `transfer_at` and fit
+#: shape (8, 16, 21 samples, 128 probes) is compiled once per process.
+ADAPTIVE_COUNT = 21
+
+
+def adaptive_kw():
+    """Keyword arguments of the shared adaptive run (a fresh dict and fit each call)."""
+    return dict(bands=2, fit_fn=standin_fit(1), probes=128, initial=8, batch=8,
+                transfer_kw=dict(directions=16))
+
+
 # --- render scenes and fields --------------------------------------------------
 
 def sky(height=64):
@@ -281,10 +294,13 @@ def np_trilinear(grid, lo, hi, points, outside_zero=True):
     i1 = np.minimum(i0 + 1, n - 1)
     extra = (1,) * (grid.ndim - 3)
     out = np.zeros(p.shape[:1] + grid.shape[3:])
+    flat = grid.reshape((-1,) + grid.shape[3:])  # one gather per corner (flat index)
+    g = 1 - f
     for c in np.ndindex(2, 2, 2):
-        idx = [np.where(c[a], i1[:, a], i0[:, a]) for a in range(3)]
-        wt = np.prod([f[:, a] if c[a] else 1 - f[:, a] for a in range(3)], axis=0)
-        out += wt.reshape((-1,) + extra) * grid[idx[0], idx[1], idx[2]]
+        i, j, k = (i1[:, a] if c[a] else i0[:, a] for a in range(3))
+        wt = (f[:, 0] if c[0] else g[:, 0]) * (f[:, 1] if c[1] else g[:, 1])
+        wt = wt * (f[:, 2] if c[2] else g[:, 2])
+        out += wt.reshape((-1,) + extra) * flat[(i * n[1] + j) * n[2] + k]
     if outside_zero:
         inside = np.all((p >= lo) & (p <= hi), axis=-1)
         out = np.where(inside.reshape((-1,) + extra), out, 0.0)

@@ -108,7 +108,7 @@ def test_fields_that_cannot_fold_say_so():
 # --------------------------------------------------------------------- float16 storage
 
 #: Tucker's float16 round trip (its elementwise `shfit.fields.tucker.float16_error_bound`):
-#: tests/test_tucker.py.
+#: tests/fields/test_tucker.py.
 FP16_KINDS = ["dense", "folded", "global", "local"]
 
 
@@ -164,7 +164,7 @@ def test_float16_render_equals_render_of_its_float32_copy(kind):
     """The float16 field renders as the float32 copy of its (rounded) values, under a HG
     phase: the path where the shaders read the stored values themselves (no light
     folded in first; a folded light is float32 whatever the storage). (Tucker renders
-    from its decompressed float32 grid: tests/test_tucker.py.)"""
+    from its decompressed float32 grid: tests/fields/test_tucker.py.)"""
     from helpers import camera
 
     vol = scenes.sphere_cloud(16, sigma_scale=8.0).volume

@@ -22,7 +22,7 @@ F32_SUM_TOL = 1e-4
 
 
 def _blob24():
-    """The Gaussian blob of tests/test_visibility.py at 24^3."""
+    """The Gaussian blob of tests/transport/test_visibility.py at 24^3."""
     return gaussian_blob(24, width=0.25, peak=1.0, centre=(0.1, -0.05, 0.0),
                          sigma_scale=4.0).volume
 

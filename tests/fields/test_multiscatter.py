@@ -8,7 +8,7 @@ refused. Bounces of a homogeneous ball under a constant light equal an independe
 radial (1D) transport solve bounce by bounce; the HG similarity relation's reduced
 medium, the split into forward and diffuse parts, its limit ``g = 0`` and its thin-medium
 limit (the second order's fluence does not depend on the phase). The comparison with
-Mitsuba 3 (``volpath`` with ``max_depth = N + 1``) is in tests/test_mitsuba.py.
+Mitsuba 3 (``volpath`` with ``max_depth = N + 1``) is in tests/interop/test_mitsuba.py.
 """
 
 from __future__ import annotations
@@ -217,7 +217,7 @@ def _radial_solve(R, sigma, albedo, radii, bounces, n_mu=48, n_s=400, n_r=200):
 #: transfer taken linear in optical depth over a segment (`shfit.fields.multiscatter`, the sweep)
 #: overestimates at the ball's partly filled edge voxels; the source ``σ_s t`` taken
 #: linear in distance measured 4.9e-2, 4.3e-2, 2.5e-2 here but misses the sub-cell skin
-#: of optically thick clouds (tests/test_mitsuba.py: -39% against -3.6% of the
+#: of optically thick clouds (tests/interop/test_mitsuba.py: -39% against -3.6% of the
 #: procedural cloud's bounce light at N = 2). The tolerance is the largest measured error
 #: plus 25%. Sensitivity: this grid (albedo 0.8) against the radial solve at albedo 0.7
 #: is off by 23%, 37%, 53%.

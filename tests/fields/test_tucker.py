@@ -422,7 +422,7 @@ def test_fit_model_tucker_from_grid_and_samples():
 
 #: A linear target is exactly of multilinear rank (2, 2, 2, 4) (x, y, z and 1 per axis)
 #: and trilinear between nodes: float32 least-squares round-off, as in
-#: tests/test_experiment.py's linear reproduction.
+#: tests/app/test_run.py's linear reproduction.
 TOL_LINEAR_REPRODUCTION = 1e-3
 
 

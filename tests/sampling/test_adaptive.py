@@ -1,7 +1,7 @@
 """Error-driven adaptive placement (shfit.sampling.adaptive): it adds ``batch`` samples per
 round until the budget (exactly ``count``) or the target error; the values it keeps
 are the exact transfer at its points; it beats the paper's scheme on held-out probes
-at the same count (``"adaptive"`` in `place_samples`: tests/test_sampling.py).
+at the same count (``"adaptive"`` in `place_samples`: tests/sampling/test_sampling.py).
 """
 
 from __future__ import annotations
@@ -24,12 +24,13 @@ def cloud():
 
 def test_adaptive_trajectory_and_values(cloud):
     v = cloud.volume
-    tkw = dict(directions=16)
-    r = A.adaptive_samples(v, 21, bands=2, fit_fn=H.standin_fit(1), probes=128, initial=8,
-                           batch=5, transfer_kw=tkw, seed=0)
+    kw = H.adaptive_kw()  # rounds of 8 from 8 to 21: the last one cut to the budget
+    tkw = kw["transfer_kw"]
+    r = A.adaptive_samples(v, H.ADAPTIVE_COUNT, **kw, seed=0)
     assert r.points.shape == (21, 3) and r.values.shape == (21, 4)
-    assert [n for n, _ in r.trajectory] == [8, 13, 18, 21]
+    assert [n for n, _ in r.trajectory] == [8, 16, 21]
     assert H.inside_box(r.points, v) and not r.reached_target
+    # the last round's 5 values (one batched `transfer_at` call) are the exact transfer
     np.testing.assert_allclose(np.asarray(r.values[-5:]),
                                np.asarray(shfit.transfer_at(v, r.points[-5:], 2, **tkw)),
                                rtol=1e-5, atol=1e-6)

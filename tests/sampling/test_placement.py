@@ -1,5 +1,5 @@
 """Sample placement (shfit.sampling.placement; every strategy through `place_samples`:
-tests/test_sampling.py): the isosurface scheme puts its
+tests/sampling/test_sampling.py): the isosurface scheme puts its
 surface points on the analytic level set of a Gaussian blob (a half-voxel slip in the
 cell-centred convention would move the surface's centre), inside points at higher
 density and outside points at lower density; the baselines follow their

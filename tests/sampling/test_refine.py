@@ -24,14 +24,20 @@ from shfit.sampling import refine as R
 FD_RTOL = 1e-4
 
 
+#: Sample points and probes of the tiny problems: one count for both (and for the
+#: image problem's points), so every eager `transfer_at` of this file has one shape per
+#: dtype and compiles once.
+N_TINY = 8
+
+
 def _tiny_problem(dtype=jnp.float32):
     sc = shfit.make_scene("gaussian_blob", 8)
     v = sc.volume
     v = Volume(np.asarray(v.density).astype(dtype), v.bbox_min.astype(dtype),
                v.bbox_max.astype(dtype), v.sigma_scale.astype(dtype))
     tkw = dict(directions=8)
-    pts = P.uniform_samples(v, 8, seed=0).astype(dtype)
-    pr = P.density_samples(v, 16, seed=5).astype(dtype)
+    pts = P.uniform_samples(v, N_TINY, seed=0).astype(dtype)
+    pr = P.density_samples(v, N_TINY, seed=5).astype(dtype)
     pv = shfit.transfer_at(v, pr, 2, **tkw)
     return v, pts, pr, pv, tkw
 
@@ -113,7 +119,7 @@ def _tiny_image_problem(degree=1, phase_g=0.0):
     from shfit.scene import lighting as L
 
     v, pts, pr, pv, tkw = _tiny_problem()
-    pts = P.uniform_samples(v, 24, seed=0).astype(jnp.float32)
+    pts = P.uniform_samples(v, N_TINY, seed=1).astype(jnp.float32)
     cam = Camera((0.3, -2.5, 0.4), (0.0, 0.0, 0.0), fov=50.0, width=8, height=8)
     l = L.project_sh(L.constant((1.0, 0.5, 0.25)), 2)
     step = float(default_step(v))

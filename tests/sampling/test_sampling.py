@@ -46,11 +46,11 @@ def test_strategies_tuple_and_unknown():
 
 
 def test_adaptive_dispatch_count(cloud):
-    kw = dict(bands=2, fit_fn=H.standin_fit(1), probes=128, initial=8, batch=5,
-              transfer_kw=dict(directions=16))
-    a = S.place_samples("adaptive", cloud.volume, 18, seed=1, **kw)
-    b = S.place_samples("adaptive", cloud.volume, 18, seed=1, **kw)
-    assert a.shape == (18, 3) and H.inside_box(a, cloud.volume)
+    # test_adaptive's run (the same compiled shapes), through the dispatcher
+    kw, n = H.adaptive_kw(), H.ADAPTIVE_COUNT
+    a = S.place_samples("adaptive", cloud.volume, n, seed=1, **kw)
+    b = S.place_samples("adaptive", cloud.volume, n, seed=1, **kw)
+    assert a.shape == (n, 3) and H.inside_box(a, cloud.volume)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
