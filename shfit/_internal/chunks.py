@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["num_chunks", "pad_chunks", "chunked_map"]
+__all__ = ["num_chunks", "pad_chunks", "chunked_map", "bucket", "pad_rows"]
 
 
 def num_chunks(n: int, chunk: int) -> int:
@@ -38,3 +38,29 @@ def chunked_map(fn, points, chunk: int, *extra):
     args = (pad_chunks(points, chunk),) + tuple(pad_chunks(e, chunk) for e in extra)
     out = jax.lax.map(lambda xs: fn(*xs), args)
     return jax.tree_util.tree_map(lambda o: o.reshape((n_ch * chunk,) + o.shape[2:])[:n], out)
+
+
+#: Sizes per octave `bucket` rounds to (8: padding costs at most 1/8 of the work).
+BUCKETS_PER_OCTAVE = 8
+
+
+def bucket(n: int, quantum: int = 1) -> int:
+    """The row count a jitted entry point compiles for when asked for ``n`` rows: ``n``
+    rounded up to a multiple of ``q = max(quantum, 2**(bit_length(n) - 4))``, i.e. one of
+    `BUCKETS_PER_OCTAVE` sizes per octave. Counts that differ a little (samples, probes,
+    cells) then share one compiled program, for at most 1/8 more work plus less than one
+    ``quantum`` of padding (docs/design.md, "Pipeline")."""
+    n = max(int(n), 1)
+    q = max(int(quantum), 1 << max(n.bit_length() - 4, 0))
+    return -(-n // q) * q
+
+
+def pad_rows(a, size: int, fill=None):
+    """``a`` ``(n, ...)`` padded at the end to ``size`` rows, with ``fill`` (a constant)
+    or copies of row 0 when ``fill`` is None; ``a`` itself when ``size == n``."""
+    pad = int(size) - a.shape[0]
+    if pad <= 0:
+        return a
+    tail = (jnp.full((pad,) + a.shape[1:], fill, a.dtype) if fill is not None
+            else jnp.broadcast_to(a[:1], (pad,) + a.shape[1:]))
+    return jnp.concatenate([a, tail], 0)

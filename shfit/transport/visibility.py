@@ -76,7 +76,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from shfit._internal.checks import check_int
-from shfit._internal.chunks import chunked_map
+from shfit._internal.chunks import bucket, chunked_map, pad_rows
 from shfit.core.sh import sh_basis, sphere_rule
 from shfit.core.volume import (  # the step rule and the march's lookup kernel are the volume's
     DEFAULT_STEP_VOXELS,
@@ -532,7 +532,8 @@ def transmittance(volume: Volume, points: Float[Array, "n 3"], dirs: Float[Array
     dirs = _check_dirs(dirs, points.dtype)
     kw = _check_march(volume, points.dtype, step, tau_cutoff, skip_empty, max_steps, chunk, block,
                       "transmittance")
-    return _transmittance_jit(volume, points, dirs, **kw)
+    n = points.shape[0]  # one compile serves nearby counts (each point marches alone)
+    return _transmittance_jit(volume, pad_rows(points, bucket(n, kw["chunk"])), dirs, **kw)[:n]
 
 
 @functools.partial(jax.jit, static_argnames=("n_steps", "chunk"))
@@ -594,7 +595,9 @@ def transfer_at(volume: Volume, points: Float[Array, "n 3"], bands: int, *,
     dirs, w = sphere_rule(directions, rule, points.dtype)
     kw = _check_march(volume, points.dtype, step, tau_cutoff, skip_empty, max_steps, chunk, block,
                       "transfer_at")
-    return _transfer_jit(volume, points, dirs, w, bands=bands, **kw)
+    n = points.shape[0]  # one compile serves nearby counts (each point marches alone)
+    return _transfer_jit(volume, pad_rows(points, bucket(n, kw["chunk"])), dirs, w, bands=bands,
+                         **kw)[:n]
 
 
 def count_lookups(volume: Volume, points, dirs, *, step: float | None = None) -> int:

@@ -8,13 +8,23 @@ import math
 import equinox as eqx
 import jax.numpy as jnp
 
+from shfit._internal.chunks import bucket, pad_rows
 from shfit.fields.base import read
 
 
 @eqx.filter_jit
-def _eval_jit(field, points):
-    """Every fitted field's ``eval``: one compile per field structure and shape."""
+def _eval_padded(field, points):
     return field._eval(points)
+
+
+def _eval_jit(field, points):
+    """Every fitted field's ``eval``: one compile per field structure and `bucket` of
+    the point count (rows padded with copies of row 0, then cut; each point's value
+    is its own)."""
+    n = points.shape[0]
+    if n == 0:
+        return _eval_padded(field, points)
+    return _eval_padded(field, pad_rows(points, bucket(n)))[:n]
 
 
 def _bands_of(value_shape):

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from shfit._internal.checks import check_chunk
-from shfit._internal.chunks import chunked_map, pad_chunks
+from shfit._internal.chunks import bucket, chunked_map, pad_chunks, pad_rows
 from shfit.fields.base import TransferField, check_storage_dtype, compute_dtype, read
 from shfit.fields.poly.bases import (
     _check_basis,
@@ -216,9 +216,11 @@ def fit_polynomial(points: ArrayLike, values: ArrayLike,
     else:
         centre, half = jnp.zeros(3, points.dtype), jnp.ones(3, points.dtype)
     limit = cond_limit(points.dtype)
+    size = bucket(n)  # one compile serves nearby counts: padding rows weigh zero
     coeffs, cond, ridge_used, rel = _global_fit_jit(
-        points, values, weights, centre, half, jnp.asarray(ridge or 0.0, points.dtype),
-        jnp.asarray(limit, points.dtype), int(degree), basis, min(chunk, n))
+        pad_rows(points, size), pad_rows(values, size, 0.0), pad_rows(weights, size, 0.0),
+        centre, half, jnp.asarray(ridge or 0.0, points.dtype),
+        jnp.asarray(limit, points.dtype), int(degree), basis, min(chunk, size))
     field = GlobalPoly(coeffs, centre, half, cond, ridge_used, rel, value_shape,
                        int(degree), basis, chunk)
     if _is_concrete(cond) and float(cond) > limit:
