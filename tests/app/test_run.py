@@ -162,3 +162,28 @@ def test_to_json_makes_arrays_lists_and_non_finite_null():
     assert json.loads(text) == {"a": 1.5, "b": [0, 1, 2], "c": [1, None], "d": [[1.0, None]]}
     with pytest.raises(TypeError, match="not JSON serialisable"):
         to_json({"x": object()})
+
+
+@pytest.mark.parametrize("phase_g", [0.0, 0.6])
+def test_a_run_with_bounces_and_a_sun_adds_light_to_every_method(phase_g, tmp_path):
+    """``[render] bounces = 2`` with a direct sun, end to end through `run_experiment`
+    (the path the default config takes): every method records its bounce grid, the
+    reference its own single-scattering image against itself with the bounces (leaving
+    them out darkens it: a positive error), and the run's lighting section names the
+    phase's treatment. ``g = 0.6`` takes the forward/diffuse split, ``g = 0`` not."""
+    cfg = _cfg(render={"bounces": 2, "methods": ["reference", "exact_sh", "dense", "fitted"]},
+               scene={"albedo": 0.9, "phase_g": phase_g},
+               light={"sun_mode": "direct", "sun_dir": [0.3, -0.5, 0.8],
+                      "sun_strength": 2.0},
+               fit={"model": ["global"]})
+    record = run_experiment(cfg, tmp_path / "out")
+    ms = record["lighting"]["multiple_scattering"]
+    assert ms["approximation"] and ms["reference_grid"] and ms["methods_grid"]
+    for name in ("reference", "exact_sh", "dense", "global"):
+        m = record["methods"][name]
+        assert m["ms_grid"] and m["ms_s"] >= 0, name
+        assert math.isfinite(m["image"]["flip"]), name
+    single = record["methods"]["reference"]["single_scattering_image"]
+    assert single["rel_mse"] > 0
+    saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert saved["lighting"]["bounces"] == 2

@@ -104,6 +104,7 @@ def _sun_info(sun_T, seconds) -> dict:
                 sun_resolution=None if shape is None else list(shape))
 
 
+@dataclasses.dataclass(frozen=True)
 class MultipleScattering:
     """The bounces 2..N of ``[render] bounces = N`` (`shfit.fields.multiscatter`): ``reference``
     the grid at twice the ``[dense]`` resolution (at most the volume's own), seeded by

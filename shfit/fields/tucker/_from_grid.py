@@ -68,6 +68,7 @@ DEFAULT_ITERATIONS = 6
 _RISE_TOL = {"float32": 1e-6, "float64": 1e-13}
 
 
+@functools.partial(jax.jit, static_argnames=("rank",))
 def _hosvd(G, rank):
     """Sequentially truncated HOSVD (Vannieuwenhoven, Vandebril & Meerbergen 2012): mode
     by mode, the SH mode first (it compresses most), the leading eigenvectors of the
