@@ -13,7 +13,7 @@ Invariants:
   (starting 80% short of it, so the test cannot pass by standing still);
 - the gradient `fit_density` follows (image loss through the differentiable renderer
   *and* the transfer of the same density) agrees with central finite differences at
-  three voxels (float64);
+  three voxels of a 6^3 blob seen by one view (float64);
 - a direct sun's direction is recovered by `fit_light(..., fit_sun_dir=True)` from a
   guess 20 degrees away (and by the CLI from its coarse scan) to the float32 round-off
   of the projected residual over its sensitivity, the light and the sun's strength then
@@ -291,8 +291,11 @@ def test_density_recovery_blob():
 
 
 def test_density_gradient_matches_finite_differences(x64):
+    """One view: `image_loss` sums the views' losses, so one view already takes the
+    gradient through the renderer and the transfer; each more view is one more copy of
+    both in the compiled gradient (its compile time, not what it checks)."""
     bands, dirs = 2, 16
-    cams = _ring(2, 8)
+    cams = _ring(1, 8)
     truth, light, targets = _blob_targets(6, cams, bands, dirs, jnp.float64)
     rest = (truth.bbox_min, truth.bbox_max, truth.sigma_scale, truth.albedo)
     d0 = 0.7 * truth.density + 0.05  # away from the optimum: a gradient to check
