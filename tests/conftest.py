@@ -3,6 +3,11 @@
 - ``x64``: run a test with ``jax_enable_x64`` on (float64 on request), restored after.
 - ``shared_data``: the ``../shared/data`` folder beside the checkout, or a clean skip.
 
+The whole session compiles through JAX's persistent cache, by the same rule as the
+`shfit` command (`shfit.app.jaxcache`: ``$SHFIT_JAX_CACHE``, ``""`` for none, else
+``$JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/shfit/jax``), turned on here before any
+test compiles, so the in-process CLI tests do not switch it on half-way.
+
 Shared helpers (real-data paths, small volumes, the least-squares zoo) live in
 ``tests/helpers.py``; tests ``import helpers as H`` rather than importing from here.
 
@@ -22,6 +27,10 @@ from pathlib import Path
 import jax
 import pytest
 from helpers import SHARED_DATA
+
+from shfit.app.jaxcache import enable_compilation_cache
+
+enable_compilation_cache()
 
 
 @pytest.fixture

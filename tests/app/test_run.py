@@ -164,13 +164,14 @@ def test_to_json_makes_arrays_lists_and_non_finite_null():
         to_json({"x": object()})
 
 
-@pytest.mark.parametrize("phase_g", [0.0, 0.6])
-def test_a_run_with_bounces_and_a_sun_adds_light_to_every_method(phase_g, tmp_path):
+def test_a_run_with_bounces_and_a_sun_adds_light_to_every_method(tmp_path):
     """``[render] bounces = 2`` with a direct sun, end to end through `run_experiment`
     (the path the default config takes): every method records its bounce grid, the
     reference its own single-scattering image against itself with the bounces (leaving
     them out darkens it: a positive error), and the run's lighting section names the
-    phase's treatment. ``g = 0.6`` takes the forward/diffuse split, ``g = 0`` not."""
+    phase's treatment. ``g = 0.6``: the forward/diffuse split, the longest bounce path
+    (tests/fields/test_multiscatter.py checks ``g = 0`` and ``g < 0`` below the run)."""
+    phase_g = 0.6
     cfg = _cfg(render={"bounces": 2, "methods": ["reference", "exact_sh", "dense", "fitted"]},
                scene={"albedo": 0.9, "phase_g": phase_g},
                light={"sun_mode": "direct", "sun_dir": [0.3, -0.5, 0.8],
