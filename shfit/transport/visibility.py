@@ -533,7 +533,8 @@ def transmittance(volume: Volume, points: Float[Array, "n 3"], dirs: Float[Array
     kw = _check_march(volume, points.dtype, step, tau_cutoff, skip_empty, max_steps, chunk, block,
                       "transmittance")
     n = points.shape[0]  # one compile serves nearby counts (each point marches alone)
-    return _transmittance_jit(volume, pad_rows(points, bucket(n, kw["chunk"])), dirs, **kw)[:n]
+    out = _transmittance_jit(volume, pad_rows(points, bucket(n, kw["chunk"])), dirs, **kw)
+    return out if out.shape[0] == n else out[:n]
 
 
 @functools.partial(jax.jit, static_argnames=("n_steps", "chunk"))
@@ -596,8 +597,9 @@ def transfer_at(volume: Volume, points: Float[Array, "n 3"], bands: int, *,
     kw = _check_march(volume, points.dtype, step, tau_cutoff, skip_empty, max_steps, chunk, block,
                       "transfer_at")
     n = points.shape[0]  # one compile serves nearby counts (each point marches alone)
-    return _transfer_jit(volume, pad_rows(points, bucket(n, kw["chunk"])), dirs, w, bands=bands,
-                         **kw)[:n]
+    out = _transfer_jit(volume, pad_rows(points, bucket(n, kw["chunk"])), dirs, w, bands=bands,
+                        **kw)
+    return out if out.shape[0] == n else out[:n]
 
 
 def count_lookups(volume: Volume, points, dirs, *, step: float | None = None) -> int:

@@ -22,9 +22,10 @@ def _eval_jit(field, points):
     the point count (rows padded with copies of row 0, then cut; each point's value
     is its own)."""
     n = points.shape[0]
-    if n == 0:
+    size = bucket(n) if n else 0
+    if size == n:  # a bucket size already (fixed render chunks): no copy, no slice
         return _eval_padded(field, points)
-    return _eval_padded(field, pad_rows(points, bucket(n)))[:n]
+    return _eval_padded(field, pad_rows(points, size))[:n]
 
 
 def _bands_of(value_shape):
