@@ -12,11 +12,12 @@ Sections and keys (defaults in brackets):
     ``path`` [""]: the volume file for ``kind = "file"`` (``.vdb``, ``.vol``, ``.npy``,
     ``.npz``), relative paths resolved against the config file's folder first, then the
     working directory; ``grid`` ["density"]: the OpenVDB grid name;
-    ``resolution`` [64]: an int or ``[nx, ny, nz]`` (procedural kinds; for files, the
-    volume is resampled to this many voxels along its longest axis when ``> 0``, ``0``
-    keeps the file's resolution); ``seed`` [0]; ``sigma_scale`` [12.0]: extinction per
-    unit density, in inverse *scene* units (the box's longest axis spans 2 units after
-    normalisation, see ``normalize``); ``albedo`` [0.9]: scalar or RGB;
+    ``resolution`` [64; 0 for files]: an int or ``[nx, ny, nz]`` (procedural kinds; a
+    file keeps its own voxels by default, ``0``, and is resampled to this many voxels
+    along its longest axis only when ``> 0`` is given); ``seed`` [0];
+    ``sigma_scale`` [12.0]: extinction per unit density, in inverse *scene* units (the
+    box's longest axis spans 2 units after normalisation, see ``normalize``);
+    ``albedo`` [0.9]: scalar or RGB;
     ``n_spheres`` [40]: primitives of the procedural clouds; ``up`` ["z"]: the volume's
     up axis (``"y"`` for Houdini/Maya files, turned so that up becomes ``+z``);
     ``normalize`` [true]: rescale a file's box so that its longest axis spans [-1, 1];
@@ -119,6 +120,16 @@ Sections and keys (defaults in brackets):
     also recover the direct sun's direction (`shfit.inverse.light.fit_light`), starting from
     ``sun_init`` ["scan"]: ``"scan"`` (the best of a coarse scan of directions) or
     ``"config"`` (``[light] sun_dir``).
+``[run]``
+    ``max_memory_gb`` [0.0]: the memory a run may use, against which its estimated peak
+    is checked before the first stage (`shfit.app.estimate`); 0: the memory available on
+    this machine (`shfit.app.memory.available_bytes`).
+``[parallel]`` (`shfit.app.parallel`)
+    ``devices`` ["all"]: ``"all"`` or a count of ``jax.devices()`` that rays, sweep
+    directions, samples and the least-squares assembly are sharded over;
+    ``coordinator`` [""]: ``host:port`` of process 0 for a run over several hosts (with
+    ``num_processes`` [1] and this host's ``process_id`` [0]; empty: one host, or the
+    environment that ``jax.distributed.initialize`` reads).
 ``[ablate]``
     ``sweep``: a table of ``"section.key" = [values...]`` (the product is run by
     ``shfit ablate``), e.g. ``sweep = { "sampling.count" = [100, 400], "fit.degree" = [1, 3] }``.
@@ -135,6 +146,7 @@ from pathlib import Path
 from typing import Any
 
 from shfit.app.models import MODELS
+from shfit.scene.scenes import SCENE_KINDS
 
 __all__ = [
     "ConfigError",
@@ -177,11 +189,12 @@ def F(default, **meta):
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
-    kind: str = F("sphere_cloud", **_choice("sphere_cloud", "cumulus", "gaussian_blob",
-                                            "homogeneous_ball", "empty", "file"))
+    kind: str = F("sphere_cloud", **_choice(*SCENE_KINDS, "file"))
     path: str = F("")
     grid: str = F("density")
-    resolution: int | tuple[int, int, int] = F(64, **_range(0, 1024))
+    #: 64 for procedural kinds; a file's default is 0 (its own voxels), set by
+    #: `config_from_dict` when the key is absent
+    resolution: int | tuple[int, int, int] = F(64, **_range(0, 4096))
     seed: int = F(0, **_range(0))
     sigma_scale: float = F(12.0, **_range(0.0))
     albedo: float | tuple[float, float, float] = F(0.9, **_range(0.0, 1.0))
@@ -312,6 +325,19 @@ class InverseConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class RunConfig:
+    max_memory_gb: float = F(0.0, **_range(0.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class ParallelConfig:
+    devices: int | str = F("all", **_range(1))
+    coordinator: str = F("")
+    num_processes: int = F(1, **_range(1, 65536))
+    process_id: int = F(0, **_range(0, 65535))
+
+
+@dataclasses.dataclass(frozen=True)
 class AblateConfig:
     sweep: dict = F({})
 
@@ -331,6 +357,8 @@ class Config:
     output: OutputConfig = dataclasses.field(default_factory=OutputConfig)
     ablate: AblateConfig = dataclasses.field(default_factory=AblateConfig)
     inverse: InverseConfig = dataclasses.field(default_factory=InverseConfig)
+    run: RunConfig = dataclasses.field(default_factory=RunConfig)
+    parallel: ParallelConfig = dataclasses.field(default_factory=ParallelConfig)
     #: the folder relative paths are resolved against (the config file's folder)
     base_dir: str = dataclasses.field(default=".", compare=False)
     source: str = dataclasses.field(default="<config>", compare=False)
@@ -348,6 +376,7 @@ _SECTION_TYPES = {
     "visibility": VisibilityConfig, "dense": DenseConfig, "sampling": SamplingConfig,
     "fit": FitConfig, "render": RenderConfig, "probes": ProbesConfig,
     "output": OutputConfig, "ablate": AblateConfig, "inverse": InverseConfig,
+    "run": RunConfig, "parallel": ParallelConfig,
 }
 
 
@@ -464,6 +493,10 @@ def split_key(key: str, where: str) -> tuple[str, str]:
 def config_from_dict(data: dict, *, source: str = "<config>", base_dir: str = ".") -> Config:
     """Validate a parsed TOML document into a `Config`."""
     kwargs = {}
+    scene = data.get("scene")
+    if (isinstance(scene, dict) and scene.get("kind") == "file"
+            and "resolution" not in scene):
+        data = dict(data, scene=dict(scene, resolution=0))  # a file keeps its voxels
     for name, table in data.items():
         if name not in _SECTION_TYPES:
             raise ConfigError(
@@ -477,7 +510,21 @@ def config_from_dict(data: dict, *, source: str = "<config>", base_dir: str = ".
         raise ConfigError(f"{source}: [light] path is required when kind = 'envmap'")
     _validate_lighting(cfg, source)
     _validate_fit(cfg, source)
+    _validate_parallel(cfg, source)
     return cfg
+
+
+def _validate_parallel(cfg: Config, source: str):
+    """``[parallel]``: ``devices`` is ``"all"`` or a count; ``process_id`` below
+    ``num_processes`` (the visible devices and the coordinator are checked when a run
+    starts, `shfit.app.parallel`)."""
+    pc = cfg.parallel
+    if isinstance(pc.devices, str) and pc.devices != "all":
+        raise ConfigError(f"{source}: [parallel] devices: expected \"all\" or a device"
+                          f" count >= 1, got {pc.devices!r}")
+    if pc.process_id >= pc.num_processes:
+        raise ConfigError(f"{source}: [parallel] process_id: {pc.process_id} must be below"
+                          f" num_processes = {pc.num_processes}")
 
 
 def _validate_fit(cfg: Config, source: str):
