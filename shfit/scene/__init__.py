@@ -23,6 +23,7 @@ from .phase import phase_light as phase_light
 from .phase import triple_product as triple_product
 from .scenes import SCENE_KINDS as SCENE_KINDS
 from .scenes import Scene as Scene
+from .scenes import block_mean as block_mean
 from .scenes import box_for_resolution as box_for_resolution
 from .scenes import cumulus as cumulus
 from .scenes import empty_scene as empty_scene
@@ -30,7 +31,10 @@ from .scenes import gaussian_blob as gaussian_blob
 from .scenes import gaussian_optical_depth as gaussian_optical_depth
 from .scenes import homogeneous_ball as homogeneous_ball
 from .scenes import make_scene as make_scene
+from .scenes import noise_cloud as noise_cloud
+from .scenes import noise_octaves as noise_octaves
 from .scenes import sphere_cloud as sphere_cloud
+from .scenes import upsample_detail as upsample_detail
 
 __all__ = [
     "Environment",
@@ -57,6 +61,10 @@ __all__ = [
     "homogeneous_ball",
     "sphere_cloud",
     "cumulus",
+    "noise_cloud",
+    "noise_octaves",
+    "upsample_detail",
+    "block_mean",
     "empty_scene",
     "gaussian_optical_depth",
     "box_for_resolution",
