@@ -25,6 +25,9 @@ from .config import load_config as load_config
 from .config import parse_override as parse_override
 from .config import split_key as split_key
 from .config import sweep_product as sweep_product
+from .estimate import Estimate as Estimate
+from .estimate import check_memory as check_memory
+from .estimate import estimate_run as estimate_run
 from .jaxcache import ENV as ENV
 from .jaxcache import cache_dir as cache_dir
 from .jaxcache import enable_compilation_cache as enable_compilation_cache
@@ -88,6 +91,9 @@ from .viewer import write_run_viewer as write_run_viewer
 from .viewer import write_viewer as write_viewer
 
 __all__ = [
+    "Estimate",
+    "check_memory",
+    "estimate_run",
     "parse_sweeps",
     "run_id",
     "read_results",

@@ -3,7 +3,10 @@
 ``shfit run CONFIG [--out DIR] [--set section.key=value ...]``
     One experiment: ``DIR/metrics.json``, ``DIR/config.toml`` (resolved),
     ``DIR/images/<method>.exr`` and ``.png`` (plus ``<method>_flip.png`` error maps), and
-    a summary table on stdout.
+    a summary table on stdout, then the wall time and the run's peak resident memory.
+    A run whose estimated peak memory (`shfit.app.estimate`) exceeds the memory
+    available, or ``[run] max_memory_gb``, is refused before its work (exit 2, one line
+    naming the estimate, the limit and the keys that lower it).
 ``shfit ablate CONFIG [--sweep section.key=v1,v2,... ...] [--out DIR] [--set ...]``
     The product of the sweeps (from the flags, else the config's ``[ablate] sweep``
     table), one ``DIR/results.jsonl`` line per finished run, resumable; then plots in

@@ -108,6 +108,12 @@ class peak_during:  # noqa: N801 (used as a context manager, like contextlib's)
         self._open.append(self.peak)
         return self.peak
 
+    def so_far(self) -> int:
+        """The open block's peak RSS until now (bytes), without ending it: what a
+        record written inside the block (``metrics.json`` in the write stage) can hold."""
+        return max(self.peak.bytes, self._sampled, rss_bytes() or 0,
+                   peak_rss_bytes() if self.peak.exact else 0)
+
     def __exit__(self, *exc) -> None:
         self._stop.set()
         if self._thread is not None:

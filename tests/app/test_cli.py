@@ -17,8 +17,10 @@ import time
 import helpers
 import numpy as np
 import pytest
+from test_estimate import assert_estimate_bounds
 
 from shfit.app.ablation import read_results
+from shfit.app.cache import format_bytes
 from shfit.app.cli import main
 
 TINY = """
@@ -102,6 +104,12 @@ def test_run_writes_complete_record(tiny, tmp_path, capsys):
     assert (out / "images" / "dense_flip.png").is_file()
     assert (out / "images" / "gallery.png").is_file()
     assert "| method |" in stdout and "reference" in stdout
+    # every stage timed and its peak memory measured, beside the estimate made before it
+    # (tests/app/test_estimate.py); the run's peak printed beside its wall time
+    assert list(m["stages"]) == ["scene", "probes", "reference", "exact_sh", "dense",
+                                 "samples", "fit global", "fit local", "write", "viewer"]
+    assert_estimate_bounds(m)
+    assert f"s, peak {format_bytes(m['peak_rss_bytes'])}" in stdout
     # [output] viewer (default): every method's transfer images, the light, the page,
     # and the page under the run's own light shows the run's own PNGs
     for name in ("reference", "exact_sh", "dense", "global", "local"):

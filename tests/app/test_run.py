@@ -12,6 +12,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_estimate import assert_estimate_bounds
 
 from shfit.app.cache import Cache, cache_key, to_json
 from shfit.app.config import ConfigError, config_from_dict
@@ -188,3 +189,6 @@ def test_a_run_with_bounces_and_a_sun_adds_light_to_every_method(tmp_path):
     assert single["rel_mse"] > 0
     saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert saved["lighting"]["bounces"] == 2
+    # the bounce grids' stage is measured, and the estimate bounds every stage's peak
+    assert "multiple scattering" in saved["stages"]
+    assert_estimate_bounds(saved)

@@ -26,7 +26,10 @@ samples + fit).
 
 The stages (`stage_reference`, `stage_exact_sh`, `stage_dense`, `stage_samples`,
 `stage_fit`, `stage_write`) each take the `RunSetup` and return what they measured;
-`run_experiment` runs them in order under a progress bar (`Stages`).
+`run_experiment` runs them in order under a progress bar (`Stages`: scene, probes,
+multiple scattering, the baselines, samples, each fit, write, viewer). Each stage's time
+and peak resident memory go to ``metrics.json`` ``stages``; the run is refused before
+its work when `shfit.app.estimate`'s peak exceeds the memory available.
 
 With a ``cache_dir`` (`shfit.app.cache.Cache`), the work that does not depend on the
 sampling and fit keys (reference, exact SH, dense grid, probes) is read back when an
@@ -45,6 +48,7 @@ from .bounces import MultipleScattering as MultipleScattering
 from .bounces import stage_multiple_scattering as stage_multiple_scattering
 from .bounces import stage_sun as stage_sun
 from .experiment import run_experiment as run_experiment
+from .output import loaded_note as loaded_note
 from .output import scene_note as scene_note
 from .output import stage_write as stage_write
 from .output import summary_table as summary_table
@@ -82,6 +86,7 @@ __all__ = [
     "run_experiment",
     "summary_table",
     "scene_note",
+    "loaded_note",
     "Stages",
     "Samples",
     "stage_reference",

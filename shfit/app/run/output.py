@@ -4,7 +4,9 @@
   FLIP map), the gallery, and ``metrics.json`` last and atomically (the schema in
   docs/design.md), so a folder with one is a finished run;
 - `summary_table`: the Markdown table ``shfit run`` prints;
-- `scene_note`: one line on what was done to a file volume (normalised, resampled).
+- `scene_note`: one line on what was done to a file volume (normalised, resampled);
+- `loaded_note`: what a file scene loaded (shape, voxel size, occupancy) and the run's
+  estimate (`shfit.app.estimate`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from shfit.io.images import write_exr, write_png
 from shfit.io.volumes import atomic_write
 from shfit.scene.scenes import Scene
 
-__all__ = ["stage_write", "summary_table", "scene_note"]
+__all__ = ["stage_write", "summary_table", "scene_note", "loaded_note"]
 
 
 def _check_out_dir(out: Path, toml_text: str):
@@ -105,8 +107,12 @@ def _ms_approximation(g: float) -> str:
 
 
 def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
-                wall_s: float) -> dict:
-    """Image errors, images, gallery and ``metrics.json`` (last); returns the metrics."""
+                wall_s: float, extra=None) -> dict:
+    """Image errors, images, gallery and ``metrics.json`` (last); returns the metrics.
+
+    ``extra``: a callable returning keys added to the record just before it is written
+    (`shfit.app.run.run_experiment`'s ``stages``, ``peak_rss_bytes`` and ``estimate``,
+    measured up to that moment)."""
     for name, img in images.items():
         err, fmap = metrics.image_error(img, images["reference"])
         results[name]["image"] = err
@@ -142,6 +148,8 @@ def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
         machine=_machine(),
         wall_s=wall_s,
     )
+    if extra is not None:
+        record.update(extra())
     atomic_write(out / "metrics.json", to_json(record))
     return record
 
@@ -175,6 +183,36 @@ def scene_note(scene: Scene) -> str | None:
             f" voxels, box {box(p['original_bbox_min'], p['original_bbox_max'])};"
             f" {'; '.join(done)}: now {shape} voxels, box"
             f" {box(np.asarray(vol.bbox_min), np.asarray(vol.bbox_max))}")
+
+
+def loaded_note(scene: Scene, estimate=None) -> str | None:
+    """Two lines on a file scene (None for a procedural one): its shape as rendered, the
+    voxel size in world units of the (normalised) box and the file's own, the occupied
+    voxels (fraction and count), and ``estimate``'s peak memory and stage times
+    (`shfit.app.estimate.Estimate.summary`). `shfit.app.run.run_experiment` prints it
+    after the scene stage (with ``echo`` or ``progress``)."""
+    p = scene.params
+    if "original_shape" not in p:
+        return None
+    vol = scene.volume
+
+    def vec(v):
+        v = np.asarray(v, np.float64)
+        return f"{v[0]:.4g}" if np.allclose(v, v[0]) else " x ".join(f"{x:.4g}" for x in v)
+
+    own = ((np.asarray(p["original_bbox_max"], np.float64)
+            - np.asarray(p["original_bbox_min"], np.float64))
+           / np.maximum(np.asarray(p["original_shape"], np.float64), 1))
+    n = int(np.prod(vol.shape))
+    occupied = (estimate.occupied_voxels if estimate is not None
+                and estimate.occupied_voxels is not None
+                else int(np.count_nonzero(np.asarray(vol.density) > 0)))
+    kept = "its own voxels" if not (isinstance(p.get("resampled"), int)
+                                    and p["resampled"] > 0) else "resampled"
+    line = (f"loaded {Path(p['path']).name}: {'x'.join(map(str, vol.shape))} voxels ({kept}),"
+            f" voxel {vec(vol.voxel_size)} world units (the file's {vec(own)}),"
+            f" occupied {100 * occupied / max(n, 1):.3g}% ({occupied:,} voxels)")
+    return line if estimate is None else line + "\n" + estimate.summary()
 
 
 def _fmt(x, spec):

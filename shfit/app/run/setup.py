@@ -70,7 +70,7 @@ def build_scene(cfg: Config) -> Scene:
                      params=dict(path=str(path), **original, up=sc.up,
                                  normalized=bool(sc.normalize), resampled=res))
     kw = dict(sigma_scale=sc.sigma_scale, albedo=sc.albedo, seed=sc.seed)
-    if sc.kind in ("sphere_cloud", "cumulus"):
+    if sc.kind in ("sphere_cloud", "cumulus", "noise_cloud"):
         kw["n_spheres"] = sc.n_spheres
     res = sc.resolution
     if isinstance(res, int) and res < 2:
