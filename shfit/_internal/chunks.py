@@ -7,7 +7,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["num_chunks", "pad_chunks", "chunked_map", "bucket", "pad_rows"]
+from shfit._internal.parallel import map_chunks, sharded_chunks, shards, sum_chunks
+
+__all__ = ["num_chunks", "pad_chunks", "chunked_map", "chunked_sum", "bucket", "pad_rows"]
 
 
 def num_chunks(n: int, chunk: int) -> int:
@@ -18,9 +20,13 @@ def num_chunks(n: int, chunk: int) -> int:
 def pad_chunks(a, chunk: int, fill=None):
     """``a`` ``(n, ...)`` as ``(num_chunks, chunk, ...)``: padded at the end with
     ``fill`` (a constant), or with copies of row 0 when ``fill`` is None (padding rows
-    are then real inputs, so nothing in them can go NaN)."""
+    are then real inputs, so nothing in them can go NaN). Under a mesh of ``D > 1``
+    devices (`shfit._internal.parallel`) the chunk count is rounded up to a multiple of
+    ``D`` with the same padding."""
     n = a.shape[0]
     n_ch = num_chunks(n, chunk)
+    if shards() > 1:
+        n_ch = sharded_chunks(n_ch)
     pad = n_ch * chunk - n
     if pad:
         tail = (jnp.full((pad,) + a.shape[1:], fill, a.dtype) if fill is not None
@@ -32,12 +38,24 @@ def pad_chunks(a, chunk: int, fill=None):
 def chunked_map(fn, points, chunk: int, *extra):
     """``fn(points_chunk, *extra_chunks)`` over padded chunks of the leading axis
     (`jax.lax.map`, padding repeats row 0), results (a PyTree of arrays with a leading
-    chunk axis) concatenated and cut back to ``n`` rows."""
+    chunk axis) concatenated and cut back to ``n`` rows. Under a mesh of ``D > 1``
+    devices each device maps its own block of chunks
+    (`shfit._internal.parallel.map_chunks`); the rows are independent, so the result is
+    the one-device one."""
     n = points.shape[0]
-    n_ch = num_chunks(n, chunk)
     args = (pad_chunks(points, chunk),) + tuple(pad_chunks(e, chunk) for e in extra)
-    out = jax.lax.map(lambda xs: fn(*xs), args)
+    n_ch = args[0].shape[0]
+    out = map_chunks(lambda xs: fn(*xs), args)
     return jax.tree_util.tree_map(lambda o: o.reshape((n_ch * chunk,) + o.shape[2:])[:n], out)
+
+
+def chunked_sum(body, init, chunked):
+    """``jax.lax.scan`` of ``body(carry, chunk) -> carry`` over the chunk axis of
+    ``chunked`` (a PyTree from `pad_chunks`, padding contributing nothing) from the zero
+    ``init``: a sum over chunks (a Gram matrix and its right-hand side). Under a mesh of
+    ``D > 1`` devices each device sums its own block and one ``psum`` adds the partial
+    sums (`shfit._internal.parallel.sum_chunks`): equal to float32 round-off."""
+    return sum_chunks(body, init, chunked)
 
 
 #: Sizes per octave `bucket` rounds to (8: padding costs at most 1/8 of the work).

@@ -36,6 +36,9 @@ from .models import FitModel as FitModel
 from .models import field_degree as field_degree
 from .models import fit_model as fit_model
 from .models import fit_weights as fit_weights
+from .parallel import Devices as Devices
+from .parallel import devices_for as devices_for
+from .parallel import start_distributed as start_distributed
 from .plots import DEGREE_KEYS as DEGREE_KEYS
 from .plots import GALLERY_TARGET_PX as GALLERY_TARGET_PX
 from .plots import ablation_plots as ablation_plots
@@ -91,6 +94,9 @@ from .viewer import write_run_viewer as write_run_viewer
 from .viewer import write_viewer as write_viewer
 
 __all__ = [
+    "Devices",
+    "devices_for",
+    "start_distributed",
     "Estimate",
     "check_memory",
     "estimate_run",

@@ -113,6 +113,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from shfit._internal.constants import FOUR_PI
+from shfit._internal.parallel import pad_to_shards, sharded, shards
 from shfit.core.sh import sphere_rule
 from shfit.core.volume import Volume, default_step, flat_lookup, padded_flat, ray_box
 from shfit.fields.base import DenseGrid
@@ -238,13 +239,22 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha):
 @functools.partial(jax.jit, static_argnames=("res", "groups"))
 def _bounce_jit(volume, trans, alpha, dirs, weights, step, res, groups):
     flat = padded_flat(volume.density)
-    out = jnp.zeros_like(trans)
-    for axis, idx in groups:
-        idx = np.asarray(idx)
-        d = dirs[idx]
-        out = out + _bounce_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]),
-                                 weights[idx], trans, jnp.asarray(step, dirs.dtype), alpha)
-    return out
+    axes = [axis for axis, _ in groups]
+    parts = [(dirs[np.asarray(idx)], weights[np.asarray(idx)]) for _, idx in groups]
+
+    def total(parts):
+        out = jnp.zeros_like(trans)
+        for axis, (d, w) in zip(axes, parts, strict=True):
+            out = out + _bounce_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]), w,
+                                     trans, jnp.asarray(step, dirs.dtype), alpha)
+        return out
+
+    if shards() == 1 or dirs.shape[0] < shards():
+        return total(parts)
+    # Under a mesh: each device sweeps its share of the directions (padded with
+    # zero-weight copies), one psum adds the devices' grids.
+    return sharded(total, "summed",
+                   [(pad_to_shards(d), pad_to_shards(w, 0.0)) for d, w in parts])
 
 
 def _groups(volume, res, dirs):

@@ -62,11 +62,14 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from shfit._internal.chunks import chunked_map, pad_rows
 from shfit._internal.constants import FOUR_PI
+from shfit._internal.parallel import sharded_chunks, shards
 from shfit.core.camera import Camera
 from shfit.core.volume import DEFAULT_STEP_VOXELS, Volume, default_step, is_concrete
 from shfit.fields.base import DenseGrid, Exact, TransferField
@@ -189,11 +192,17 @@ def fused_march(volume, rays: Rays, h, chunk, shader, channels):
     """The fused march over all chunks of ``rays`` (`shfit.transport.march.setup_rays`)
     with ``shader`` (`shfit.render.shading`; None marches density alone): ``tau
     (n_pix,)``, ``acc (n_pix, channels)`` (device arrays) and the number of shaded
-    samples. The loop `render_image`'s fused path and `bare_march` run."""
+    samples. The loop `render_image`'s fused path and `bare_march` run; under a mesh of
+    several devices (`shfit.app.parallel`) the chunks are split over the devices
+    (`_march_sharded`), each ray's result unchanged."""
     dt = rays.o.dtype
     h_arr = jnp.asarray(h, dt)
     max_steps = jnp.asarray(rays.max_steps, jnp.int32)
     n_chunks = rays.o.shape[0] // chunk
+    if shards() > 1:
+        tau, acc, count = _march_sharded(volume, shader, rays.o, rays.d, rays.t_start,
+                                         rays.t_end, h_arr, max_steps, channels, chunk)
+        return tau[: rays.n_pix], acc[: rays.n_pix], int(jnp.sum(count))
     shaped = [a.reshape((n_chunks, chunk) + a.shape[1:])
               for a in (rays.o, rays.d, rays.t_start, rays.t_end)]
     outs = [march_shaded(volume, shader, *(a[c] for a in shaped), h_arr, max_steps, channels)
@@ -202,6 +211,23 @@ def fused_march(volume, rays: Rays, h, chunk, shader, channels):
     acc = jnp.concatenate([a for _, a, _ in outs])[: rays.n_pix]
     count = sum(int(jnp.sum(c)) for _, _, c in outs)
     return tau, acc, count
+
+
+@eqx.filter_jit
+def _march_sharded(volume, shader, o, d, t_start, t_end, h, max_steps, channels, chunk):
+    """`fused_march` under a mesh of several devices: the ray chunks (padded to a
+    multiple of the device count with empty rays, ``t_end = t_start``) split over the
+    devices, each marching its own chunks one after another
+    (`shfit._internal.chunks.chunked_map`), every chunk with its own early termination
+    as in the one-device loop."""
+    n = sharded_chunks(o.shape[0] // chunk) * chunk
+    o, d = pad_rows(o, n), pad_rows(d, n)
+    t_start, t_end = pad_rows(t_start, n, 0.0), pad_rows(t_end, n, 0.0)
+
+    def one(o, d, ts, te):
+        return march_shaded(volume, shader, o, d, ts, te, h, max_steps, channels)
+
+    return chunked_map(one, o, chunk, d, t_start, t_end)
 
 
 def _transfer_images_fused(volume, field, light, K, camera, *, step, chunk, occupancy,

@@ -29,6 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from shfit._internal.checks import check_int
+from shfit._internal.parallel import pad_to_shards, sharded, shards
 from shfit.core.sh import sh_basis, sphere_rule
 from shfit.core.volume import Volume, default_step, flat_lookup, padded_flat, ray_box
 from shfit.transport.visibility import DEFAULT_DIRECTIONS
@@ -131,13 +132,22 @@ def _sweep_axis(volume, flat, res, axis, dirs, signs, Yw, step):
 def _sweep_jit(volume, dirs, weights, step, res, bands, groups):
     flat = padded_flat(volume.density)
     Yw = sh_basis(dirs, bands) * weights[:, None]
-    out = jnp.zeros(res + (bands * bands,), dirs.dtype)
-    for axis, idx in groups:
-        idx = np.asarray(idx)
-        d = dirs[idx]
-        out = out + _sweep_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]), Yw[idx],
-                                jnp.asarray(step, dirs.dtype))
-    return out
+    axes = [axis for axis, _ in groups]
+    parts = [(dirs[np.asarray(idx)], Yw[np.asarray(idx)]) for _, idx in groups]
+
+    def total(parts):
+        out = jnp.zeros(res + (bands * bands,), dirs.dtype)
+        for axis, (d, yw) in zip(axes, parts, strict=True):
+            out = out + _sweep_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]), yw,
+                                    jnp.asarray(step, dirs.dtype))
+        return out
+
+    if shards() == 1 or dirs.shape[0] < shards():
+        return total(parts)
+    # Under a mesh: each device sweeps its share of every axis group's directions
+    # (padded with zero-weight copies) and one psum adds the devices' grids.
+    return sharded(total, "summed",
+                   [(pad_to_shards(d), pad_to_shards(yw, 0.0)) for d, yw in parts])
 
 
 def dense_grid_sweep(volume: Volume, resolution, bands: int, *,

@@ -21,6 +21,7 @@ from shfit.app.cache import Cache, format_bytes, to_json
 from shfit.app.config import Config, config_to_toml
 from shfit.app.estimate import check_memory, estimate_run
 from shfit.app.memory import peak_during, rss_bytes
+from shfit.app.parallel import Devices, devices_for
 from shfit.app.run.bounces import stage_multiple_scattering
 from shfit.app.run.output import (
     _check_out_dir,
@@ -81,11 +82,14 @@ def run_experiment(cfg: Config, out_dir, *, progress: bool = False, echo: bool =
     # a procedural scene's shape is in the config: refuse what cannot fit at any
     # occupancy before building it (a file's shape is known once loaded: after "scene")
     check_memory(estimate_run(cfg, names), cfg)
+    # [parallel]: the devices the stages are sharded over (bad values refused here,
+    # before any work; shfit.app.parallel)
+    devices = devices_for(cfg)
     whole = peak_during()
-    with whole, Stages(names, progress) as stages:
+    with devices.context(), whole, Stages(names, progress) as stages:
         record, page = _run_stages(cfg, out, toml_text, stages, Cache(cache_dir), methods,
                                    fitted, viewer, chatty=echo or progress, whole=whole,
-                                   names=names)
+                                   names=names, devices=devices)
     if echo:
         print(summary_table(record))
         print(f"\nwrote {out}/metrics.json, config.toml, images/ in {record['wall_s']:.1f} s,"
@@ -95,20 +99,22 @@ def run_experiment(cfg: Config, out_dir, *, progress: bool = False, echo: bool =
     return json.loads(to_json(record))
 
 
-def _peaks(stages: Stages, whole: peak_during, est) -> dict:
+def _peaks(stages: Stages, whole: peak_during, est, devices: Devices) -> dict:
     """``metrics.json``'s ``stages`` (each stage's seconds and peak, the open one's so
     far), ``peak_rss_bytes`` (the run's peak: the larger of the whole run's block and
     every stage's), ``peak_rss_stage`` (the stage that reached it) and ``estimate``
-    (`shfit.app.estimate.Estimate.to_json`, made before the probes)."""
+    (`shfit.app.estimate.Estimate.to_json`, made before the probes), and ``devices``
+    (`shfit.app.parallel.Devices.record`)."""
     rec = stages.so_far()
     top = max(rec, key=lambda k: rec[k]["peak_rss_bytes"], default=None)
     stage_peak = rec[top]["peak_rss_bytes"] if top is not None else 0
     return dict(stages=rec, peak_rss_bytes=max(int(whole.so_far()), stage_peak),
-                peak_rss_stage=top, estimate=est.to_json())
+                peak_rss_stage=top, estimate=est.to_json(), devices=devices.record())
 
 
 def _run_stages(cfg: Config, out: Path, toml_text: str, stages: Stages, cache: Cache,
-                methods, fitted, viewer: bool, chatty: bool, whole: peak_during, names):
+                methods, fitted, viewer: bool, chatty: bool, whole: peak_during, names,
+                devices: Devices):
     """`run_experiment`'s stages, each under ``stages``: ``(metrics record, viewer page
     or None)``."""
     kept: dict | None = {} if viewer else None
@@ -145,12 +151,12 @@ def _run_stages(cfg: Config, out: Path, toml_text: str, stages: Stages, cache: C
             results[model], images[model] = stage_fit(setup, model, samples, kept)
     with stages.stage("write"):
         record = stage_write(out, setup, results, images, time.perf_counter() - t_start,
-                             extra=lambda: _peaks(stages, whole, est))
+                             extra=lambda: _peaks(stages, whole, est, devices))
     page = None
     if viewer and any(name != "reference" for name in kept):
         with stages.stage("viewer"):
             page = write_run_viewer(out, setup, kept)
-        record.update(_peaks(stages, whole, est))
+        record.update(_peaks(stages, whole, est, devices))
         atomic_write(out / "metrics.json", to_json(record))
     elif viewer and chatty:
         stages.note("viewer: not written (every SH method was read from the cache)")

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from shfit._internal.checks import check_chunk
-from shfit._internal.chunks import bucket, chunked_map, pad_chunks, pad_rows
+from shfit._internal.chunks import bucket, chunked_map, chunked_sum, pad_chunks, pad_rows
 from shfit.fields.base import TransferField, check_storage_dtype, compute_dtype, read
 from shfit.fields.poly.bases import (
     _check_basis,
@@ -65,10 +65,12 @@ def _global_fit_jit(points, values, weights, centre, half, ridge, limit, degree,
         x, y, w = xs
         P = poly_basis((x - centre) / half, degree, basis)
         Pw = P * w[:, None]
-        return (A + Pw.T @ P, B + Pw.T @ y), None
+        return A + Pw.T @ P, B + Pw.T @ y
 
-    (A, B), _ = jax.lax.scan(assemble, (jnp.zeros((m, m), dt), jnp.zeros((m, R), dt)),
-                             (P_ch, Y_ch, W_ch))
+    # Each device's partial Gram and right-hand side, summed by psum under a mesh
+    # (the normal equations make this exact up to the order of additions).
+    A, B = chunked_sum(assemble, (jnp.zeros((m, m), dt), jnp.zeros((m, R), dt)),
+                       (P_ch, Y_ch, W_ch))
     gram = GramFactor.factor(A, ridge, limit=limit)
     coeffs, cond, ridge_used = gram.solve(B), gram.cond, gram.ridge
 
@@ -76,10 +78,9 @@ def _global_fit_jit(points, values, weights, centre, half, ridge, limit, degree,
         num, den = carry
         x, y, w = xs
         r = poly_basis((x - centre) / half, degree, basis) @ coeffs - y
-        return (num + jnp.sum(w[:, None] * r * r), den + jnp.sum(w[:, None] * y * y)), None
+        return num + jnp.sum(w[:, None] * r * r), den + jnp.sum(w[:, None] * y * y)
 
-    (num, den), _ = jax.lax.scan(resid, (jnp.zeros((), dt), jnp.zeros((), dt)),
-                                 (P_ch, Y_ch, W_ch))
+    num, den = chunked_sum(resid, (jnp.zeros((), dt), jnp.zeros((), dt)), (P_ch, Y_ch, W_ch))
     rel = jnp.sqrt(num / jnp.where(den > 0, den, 1.0))
     return coeffs, cond, ridge_used, rel
 

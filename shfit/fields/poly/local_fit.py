@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import ArrayLike
 
 from shfit._internal.checks import check_chunk
-from shfit._internal.chunks import pad_chunks
+from shfit._internal.chunks import chunked_sum, pad_chunks
 from shfit.core.volume import Volume
 from shfit.fields.base import check_storage_dtype
 from shfit.fields.poly.bases import _check_basis, _check_degree, num_terms, poly_basis
@@ -69,13 +69,15 @@ def _local_assemble_jit(points, values, weights, index, grid_lo, cell_size, over
         A = A.at[cid].add(Pw[..., :, None] * P[..., None, :])
         B = B.at[cid].add(Pw[..., :, None] * y[:, None, None, :])
         cnt = cnt.at[cid].add(ok.astype(jnp.int32))
-        return (A, B, cnt), None
+        return A, B, cnt
 
     init = (jnp.zeros((n_cells + 1, m, m), dt), jnp.zeros((n_cells + 1, m, R), dt),
             jnp.zeros((n_cells + 1,), jnp.int32))
-    (A, B, cnt), _ = jax.lax.scan(body, init, (pad_chunks(points, chunk, fill=0.0),
-                                              pad_chunks(values, chunk, fill=0.0),
-                                              pad_chunks(weights, chunk, fill=0.0)))
+    # Under a mesh each device assembles every cell's Gram from its own samples and one
+    # psum adds them (a copy of the cells' Grams per device).
+    A, B, cnt = chunked_sum(body, init, (pad_chunks(points, chunk, fill=0.0),
+                                         pad_chunks(values, chunk, fill=0.0),
+                                         pad_chunks(weights, chunk, fill=0.0)))
     return A[:-1], B[:-1], cnt[:-1]
 
 
