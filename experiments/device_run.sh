@@ -17,6 +17,12 @@
 # rerun). The per-step limits below keep the whole call inside 9.5 minutes; a step that
 # runs out leaves the others' results. Absolute times are quoted only from these files;
 # the CPU files stay as they are.
+#
+# "bash experiments/device_run.sh scale" instead runs the scale series (issue 22, item 4)
+# at the sizes the CPU cannot afford: the noise cloud from 64 up to 512 voxels on the long
+# axis and the Disney cloud native, x2 and x4 (--big), every device JAX sees ([parallel]
+# devices = "all", the default), in one 570 s step; it resumes from its points.jsonl, so
+# a second call (carry ["runs/bench_scale"] back in) continues where the first stopped.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT="${OUT:-/tmp/device_out}"
@@ -34,12 +40,19 @@ step() {  # step SECONDS NAME ARGS...: run one benchmark under its own limit, lo
   local limit=$1 name=$2
   shift 2
   echo "== $name ($limit s)"
-  timeout "$limit" python3 "experiments/$name.py" "$@" 2>&1 | tail -n 40 > "$OUT/$name.log"
+  # as a module: the benchmarks import their experiments._* helpers relatively
+  timeout "$limit" python3 -m "experiments.$name" "$@" 2>&1 | tail -n 40 > "$OUT/$name.log"
   echo "   exit ${PIPESTATUS[0]}"
 }
-step 120 bench_visibility
-step 200 bench_render
-step 230 bench_paper --scenes paper --models global,local,mls --size 256
+if [ "${1:-}" = "scale" ]; then
+  step 570 bench_scale --big --max-res 616
+  mkdir -p "$OUT/bench_scale_work"
+  cp runs/bench_scale/points.jsonl "$OUT/bench_scale_work/" 2>/dev/null
+else
+  step 120 bench_visibility
+  step 200 bench_render
+  step 230 bench_paper --scenes paper --models global,local,mls --size 256
+fi
 for f in experiments/results/*_nvidia*.json experiments/results/*_nvidia*.md; do
   [ -f "$f" ] && cp "$f" "$OUT/"
 done
