@@ -374,6 +374,7 @@ class _TreeReader:
         self.background = dtype.type(0)
         self.tiles: list[tuple[np.ndarray, int, float, bool]] = []  # origin, edge, value, on
         self.leaf_origins: list[np.ndarray] = []
+        self.leaf_masks: list[np.ndarray] = []  # each leaf's packed topology value mask
         self.root_children: list[tuple[tuple[int, int, int], list[int]]] = []
 
     # -- values ---------------------------------------------------------------------
@@ -472,33 +473,42 @@ class _TreeReader:
         child_mask = s.mask(n, f"child mask of {what}")
         value_mask = s.mask(n, f"value mask of {what}")
         values = self.read_values(n, value_mask, f"tile values of {what}")
-        idx = np.arange(n)
         dim = 1 << log2
-        local = np.stack([idx >> (2 * log2), (idx >> log2) & (dim - 1), idx & (dim - 1)], -1)
-        offsets = origin + (local.astype(np.int64) << child_total)
+
+        def offsets(idx):  # the origins of the children/tiles at flat indices ``idx``
+            idx = idx.astype(np.int64)
+            local = np.stack([idx >> (2 * log2), (idx >> log2) & (dim - 1), idx & (dim - 1)],
+                             -1)
+            return origin + (local << child_total)
+
         tile_idx = np.nonzero(~child_mask & (value_mask | (values != self.background)))[0]
-        for i in tile_idx:
-            self._add_tile(offsets[i], 1 << child_total, values[i], bool(value_mask[i]))
+        for i, o in zip(tile_idx, offsets(tile_idx), strict=True):
+            self._add_tile(o, 1 << child_total, values[i], bool(value_mask[i]))
         leaf_level = level + 1 == len(self.log2) - 1
-        for i in np.nonzero(child_mask)[0]:
+        for o in offsets(np.nonzero(child_mask)[0]):
             if leaf_level:
-                s.take((1 << (3 * self.log2[-1])) // 8, f"leaf value mask under {what}")
-                self.leaf_origins.append(offsets[i])
+                # kept packed (a bit a voxel): the active bbox is known before the buffers
+                self.leaf_masks.append(np.frombuffer(s.take(
+                    (1 << (3 * self.log2[-1])) // 8, f"leaf value mask under {what}"),
+                    np.uint8))
+                self.leaf_origins.append(o)
             else:
-                self._read_internal_topology(level + 1, offsets[i])
+                self._read_internal_topology(level + 1, o)
 
     # -- buffers -------------------------------------------------------------------
-    def read_buffers(self):
+    def read_buffers(self, write):
+        """Every leaf's value mask and voxel values, each handed to ``write(leaf index,
+        mask (n,) bool, values (n,))`` as it is read (nothing is kept)."""
         n = 1 << (3 * self.log2[-1])
-        masks = [None] * len(self.leaf_origins)
-        values = [None] * len(self.leaf_origins)
         for _, leaves in sorted(self.root_children, key=lambda c: c[0]):
             for li in leaves:
                 what = f"leaf at {tuple(self.leaf_origins[li].tolist())}"
+                pos = self.s.pos
                 m = self.s.mask(n, f"value mask of {what}")
-                masks[li] = m
-                values[li] = self.read_values(n, m, f"voxels of {what}")
-        return masks, values
+                if bytes(self.s.buf[pos:self.s.pos]) != self.leaf_masks[li].tobytes():
+                    self.s.fail(f"corrupt file: the value mask of the {what} at offset {pos}"
+                                " differs from the one in the tree's topology")
+                write(li, m, self.read_values(n, m, f"voxels of {what}"))
 
 
 def _blosc_decompress(packed: bytes, s: _Stream) -> bytes:
@@ -567,10 +577,9 @@ def read_vdb(path: str | os.PathLike, grid: str = "density") -> VDBGrid:
                f" translation {translation.tolist()}")
     tree = _TreeReader(s, grid, log2dims, dtype, desc.half, compression)
     tree.read_topology()
-    masks, values = tree.read_buffers()
+    dense, active, lo, hi = _densify(tree, path)
     if s.pos > desc.end_pos:
         s.fail(f"corrupt file: grid {grid!r} ran past its end offset {desc.end_pos}")
-    dense, active, lo, hi = _densify(tree, masks, values, path)
     return VDBGrid(
         path=path,
         name=desc.name,
@@ -589,41 +598,61 @@ def read_vdb(path: str | os.PathLike, grid: str = "density") -> VDBGrid:
         translation=translation,
         metadata=meta,
         file_metadata=fmeta,
-        leaf_count=len(masks),
+        leaf_count=len(tree.leaf_origins),
         tile_count=len(tree.tiles),
     )
 
 
-def _densify(tree: _TreeReader, masks, values, path: Path):
+#: Leaves whose unpacked masks `_active_bbox` holds at once (512 bytes each for 8^3
+#: leaves, 256 kB a chunk and a few copies): the bbox pass takes O(this), not O(leaves).
+_BBOX_CHUNK_LEAVES = 512
+
+
+def _active_bbox(tree: _TreeReader):
+    """The inclusive index bbox ``(lo, hi)`` of the active voxels (leaves' topology
+    masks and active tiles), or None when there are none."""
     leaf_dim = 1 << tree.log2[-1]
-    if masks:
-        origins = np.stack(tree.leaf_origins)
-        m = np.stack(masks).reshape(-1, leaf_dim, leaf_dim, leaf_dim)
-        has = m.reshape(len(masks), -1).any(axis=1)
-    else:
-        origins = np.zeros((0, 3), np.int64)
-        m = np.zeros((0, leaf_dim, leaf_dim, leaf_dim), bool)
-        has = np.zeros(0, bool)
     los, his = [], []
-    if has.any():
-        mh, oh = m[has], origins[has]
+    for c in range(0, len(tree.leaf_masks), _BBOX_CHUNK_LEAVES):
+        packed = np.stack(tree.leaf_masks[c:c + _BBOX_CHUNK_LEAVES])
+        m = np.unpackbits(packed, axis=1, bitorder="little").view(bool)
+        m = m.reshape(-1, leaf_dim, leaf_dim, leaf_dim)
+        has = m.reshape(len(m), -1).any(axis=1)
+        if not has.any():
+            continue
+        oh = np.stack(tree.leaf_origins[c:c + _BBOX_CHUNK_LEAVES])
+        mh, oh = (m, oh) if has.all() else (m[has], oh[has])
+        lo, hi = np.empty(3, np.int64), np.empty(3, np.int64)
         for ax in range(3):
             occ = mh.any(axis=tuple(a + 1 for a in range(3) if a != ax))  # (L, dim)
             first = occ.argmax(axis=1)
             last = leaf_dim - 1 - occ[:, ::-1].argmax(axis=1)
-            los.append((oh[:, ax] + first).min())
-            his.append((oh[:, ax] + last).max())
-        los, his = [np.asarray(los)], [np.asarray(his)]
+            lo[ax] = (oh[:, ax] + first).min()
+            hi[ax] = (oh[:, ax] + last).max()
+        los.append(lo)
+        his.append(hi)
     for origin, edge, _, active in tree.tiles:
         if active:
             los.append(origin)
             his.append(origin + edge - 1)
     if not los:
+        return None
+    return (np.min(np.stack(los), axis=0).astype(np.int64),
+            np.max(np.stack(his), axis=0).astype(np.int64))
+
+
+def _densify(tree: _TreeReader, path: Path):
+    """Read the tree's buffers straight into the dense array of its active bbox: the
+    dense values and mask are allocated once from the topology, tiles first, then each
+    leaf as it is decoded (peak: the dense arrays and one leaf)."""
+    leaf_dim = 1 << tree.log2[-1]
+    box = _active_bbox(tree)
+    if box is None:
+        tree.read_buffers(lambda *_: None)  # the buffers still have to check out
         z = np.zeros((0, 0, 0))
         return (z.astype(tree.dtype), z.astype(bool), np.zeros(3, np.int64),
                 np.full(3, -1, np.int64))
-    lo = np.min(np.stack(los), axis=0).astype(np.int64)
-    hi = np.max(np.stack(his), axis=0).astype(np.int64)
+    lo, hi = box
     shape = tuple((hi - lo + 1).tolist())
     if np.prod(shape, dtype=np.float64) > _MAX_DENSE_VOXELS:
         raise ShfitIOError(
@@ -647,9 +676,12 @@ def _densify(tree: _TreeReader, masks, values, path: Path):
         if dst is not None:
             dense[dst] = value
             active[dst] = on
-    for origin, mask, vals in zip(origins, m, values, strict=True):
-        dst, src = clip(origin, leaf_dim)
+
+    def write(li, mask, vals):
+        dst, src = clip(tree.leaf_origins[li], leaf_dim)
         if dst is not None:
             dense[dst] = vals.reshape(leaf_dim, leaf_dim, leaf_dim)[src]
-            active[dst] = mask[src]
+            active[dst] = mask.reshape(leaf_dim, leaf_dim, leaf_dim)[src]
+
+    tree.read_buffers(write)
     return dense, active, lo, hi

@@ -101,8 +101,9 @@ def _density_np(volume: Volume) -> np.ndarray:
 
 
 def require_density(volume: Volume, who: str) -> np.ndarray:
-    """The density in float64, or a ValueError (naming ``who``) when it is all zero."""
-    d = _density_np(volume)
+    """The density as numpy in its own dtype (a view of a CPU array: no float64 copy of
+    the grid), or a ValueError (naming ``who``) when it is all zero."""
+    d = np.asarray(volume.density)
     if not d.max() > 0:
         raise ValueError(
             f"{who}: the volume is empty (every density is zero); density-driven placement"
@@ -125,15 +126,18 @@ def coarse_density(volume: Volume, coarse: int | None = DEFAULT_COARSE) -> np.nd
     """The density resampled (anti-aliased, cell-centred, same bbox) so that its longest
     axis has ``coarse`` cells: ``(cx, cy, cz)`` float64. ``coarse=None`` or a value at
     least the volume's longest axis returns the density itself."""
-    d = _density_np(volume)
-    if coarse is None or int(coarse) >= max(d.shape):
-        return d
+    if coarse is None or int(coarse) >= max(volume.shape):
+        return _density_np(volume)
+    # resized from the density's own float32 (the float64 copy it once took rounded
+    # back to the same float32): no copy of the grid beyond the resize's own
+    d = volume.density
     coarse = int(coarse)
     if coarse < 2:
         raise ValueError(f"coarse={coarse}: expected at least 2 cells on the longest axis")
     scale = coarse / max(d.shape)
     shape = tuple(max(2, int(round(s * scale))) for s in d.shape)
-    out = jax.image.resize(jnp.asarray(d, jnp.float32), shape, "linear", antialias=True)
+    out = jax.image.resize(jnp.asarray(d).astype(jnp.float32), shape, "linear",
+                           antialias=True)
     return np.maximum(np.asarray(out, np.float64), 0.0)
 
 
@@ -344,6 +348,27 @@ def uniform_samples(volume: Volume, count: int, *, seed: int = 0) -> Float[Array
     return clip_to_box(lo + rng.random((count, 3)) * (hi - lo), volume)
 
 
+def _draw_voxels(d: np.ndarray, count: int, power: float, rng) -> np.ndarray:
+    """``count`` flat voxel indices drawn with probability ``∝ d**power`` (float64): the
+    draw of ``rng.choice(d.size, count, p=w / w.sum())`` (the inverse CDF of a
+    ``rng.random(count)``, searched to the right), over the occupied voxels only.
+
+    A zero-weight voxel adds nothing to the CDF, so dropping them leaves the draw as it
+    was; memory is one bool per voxel and 24 bytes per occupied voxel (its index, its
+    weight, then the CDF in place), not the 32 bytes per voxel of float64 copies. The one
+    difference is the weights' sum taken over the occupied voxels (a different rounding
+    of the same sum, a relative change of ~1e-16 that `Generator.choice` renormalises
+    away; a draw moves only if it falls within that of a CDF step)."""
+    nz = np.flatnonzero(d.reshape(-1) > 0)
+    w = d.reshape(-1)[nz].astype(np.float64)
+    if power != 1:
+        w **= power
+    w /= w.sum()
+    cdf = np.cumsum(w, out=w)
+    cdf /= cdf[-1]
+    return nz[np.searchsorted(cdf, rng.random(count), side="right")]
+
+
 def density_samples(volume: Volume, count: int, *, seed: int = 0,
                     power: float = 1.0) -> Float[Array, "count 3"]:
     """``count`` points in occupied voxels, each voxel drawn with probability
@@ -354,9 +379,8 @@ def density_samples(volume: Volume, count: int, *, seed: int = 0,
     if not (np.isfinite(power) and power > 0):
         raise ValueError(f"power={power}: expected a positive exponent")
     d = require_density(volume, "density_samples")
-    w = d.reshape(-1) ** power
     rng = np.random.default_rng(seed)
-    flat = rng.choice(w.size, size=count, p=w / w.sum())
+    flat = _draw_voxels(d, count, power, rng)
     idx = np.stack(np.unravel_index(flat, d.shape), -1).astype(np.float64)
     lo, hi = _box(volume)
     vox = (hi - lo) / np.asarray(d.shape)

@@ -1,4 +1,5 @@
-"""Memory of the local fit's occupancy marking (issue 22, "Production scale").
+"""Memory of the local fit's occupancy marking, the probes' density draw and the
+octree's occupancy table (issue 22, "Production scale"; the last two below).
 
 `occupied_cells` marks the cells `fit_local(..., occupancy=volume)` creates. It used to
 take the 8 corners of every occupied voxel and the 8 cells around each corner: 64
@@ -19,8 +20,10 @@ import numpy as np
 import pytest
 
 from shfit.core.volume import Volume
+from shfit.fields.octree import fit_octree
 from shfit.fields.poly import fit_local
 from shfit.fields.poly.local_fit import occupied_cells
+from shfit.sampling import density_samples
 
 _OFFS8 = np.stack(np.meshgrid(*[np.arange(2)] * 3, indexing="ij"), -1).reshape(8, 3)
 
@@ -174,3 +177,91 @@ def test_the_corner_expansion_is_what_the_measure_sees():
     """The guard: the same measure sees the reference's 64 triples per voxel."""
     vol, n_occ = _cpu_volume(24, 0.17)
     assert _peak_bytes(_reference_cells, vol, (12, 12, 12)) >= CORNER_EXPANSION_BYTES * n_occ
+
+
+# ------------------------------------------------- the probes' draw and the octree's table
+#
+# Two more per-voxel intermediates of a run's stages (issue 22's audit), measured the
+# same way (`tracemalloc`: both are plain numpy) at two sizes:
+#
+# - `density_samples` (the probes, ``[sampling] strategy = "density"``) drew its voxels
+#   through float64 copies of the whole grid: the density, its weights, the
+#   probabilities and `Generator.choice`'s CDF, 32 bytes a voxel (4 GB on a 512^3
+#   cloud). It now draws the same voxels from the occupied ones only: a bool mask of
+#   the grid, then the occupied voxels' indices, weights and CDF.
+# - `fit_octree(occupancy=volume)` keeps a summed-volume table of the occupancy; it was
+#   built as three int64 cumulative sums, 33 bytes a voxel at its peak, and is now
+#   summed in place in int32.
+
+#: `density_samples`' peak, bytes per voxel of the grid: the bool occupancy mask (1).
+DRAW_BYTES_PER_VOXEL = 1
+#: ... plus bytes per occupied voxel: its flat index (int64, 8), its float64 weight (8),
+#: the CDF summed in place over it and the index array's temporaries (measured 14.2 at
+#: 64^3 and 96^3, 17% occupied).
+DRAW_BYTES_PER_OCCUPIED = 24
+#: What the float64 draw held per voxel of the grid.
+OLD_DRAW_BYTES_PER_VOXEL = 32
+
+#: `fit_octree(occupancy=...)`'s numpy peak per voxel: the int32 table (4) and the bool
+#: occupancy (1), measured 5.2-5.3 at 64^3 and 96^3, plus `OCTREE_FIXED_BYTES` for the
+#: fit's own arrays (its samples and cells, the same at every grid size).
+OCTREE_BYTES_PER_VOXEL = 5.5
+OCTREE_FIXED_BYTES = 200_000
+#: What the int64 cumulative sums held per voxel.
+OLD_OCTREE_BYTES_PER_VOXEL = 33
+
+
+def _cpu_density(n, fraction):
+    """`_cpu_volume` with densities in (0.1, 1): the draw's weights are not all equal."""
+    rng = np.random.default_rng(n + 1)
+    dens = ((rng.random((n, n, n)) < fraction) * rng.uniform(0.1, 1.0, (n, n, n)))
+    dens = dens.astype(np.float32)
+    return Volume(jax.device_put(dens, jax.devices("cpu")[0])), int((dens > 0).sum())
+
+
+def test_density_samples_memory_is_linear_in_the_occupied_voxels():
+    peaks = []
+    for n in (48, 96):
+        vol, n_occ = _cpu_density(n, 0.17)
+        peak = _peak_bytes(lambda v: density_samples(v, 2000, seed=1), vol)
+        bound = DRAW_BYTES_PER_VOXEL * n**3 + DRAW_BYTES_PER_OCCUPIED * n_occ
+        assert n**3 <= peak <= bound, (n, peak, bound)  # >=: the bool mask
+        assert peak < OLD_DRAW_BYTES_PER_VOXEL * n**3 / 4, (n, peak / n**3)
+        peaks.append(peak)
+    assert peaks[1] / peaks[0] <= 1.1 * 8, peaks  # 8x the voxels, at most ~8x the peak
+
+
+def test_density_samples_draw_is_the_choice_over_the_grid():
+    """The draw from the occupied voxels is `Generator.choice` over every voxel (its
+    inverse CDF; zero-weight voxels add no step), point for point."""
+    rng = np.random.default_rng(5)
+    for shape, fraction, power in (((9, 5, 13), 0.05, 1.0), ((16, 16, 16), 0.6, 2.0),
+                                   ((1, 7, 3), 0.5, 0.5)):
+        dens = ((rng.random(shape) < fraction) * rng.uniform(0, 3, shape))
+        dens[0, 0, 0] = 1.0  # never empty
+        vol = Volume(dens.astype(np.float32))
+        got = np.asarray(density_samples(vol, 500, seed=3, power=power))
+        d = np.asarray(vol.density, np.float64)
+        w = d.reshape(-1) ** power
+        r = np.random.default_rng(3)
+        flat = r.choice(w.size, size=500, p=w / w.sum())
+        idx = np.stack(np.unravel_index(flat, d.shape), -1).astype(np.float64)
+        lo, hi = np.asarray(vol.bbox_min, np.float64), np.asarray(vol.bbox_max, np.float64)
+        ref = np.clip(lo + (idx + r.random((500, 3))) * (hi - lo) / d.shape, lo, hi)
+        np.testing.assert_array_equal(got, ref.astype(np.float32))
+
+
+def test_fit_octree_occupancy_memory_is_linear_in_the_grid():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-0.9, 0.9, (300, 3)).astype(np.float32)
+    v = np.stack([np.sin(p[:, 0]), p[:, 1] * p[:, 2]], -1).astype(np.float32)
+    peaks = []
+    for n in (48, 96):
+        vol, _ = _cpu_density(n, 0.17)
+        peak = _peak_bytes(lambda vol: fit_octree(p, v, occupancy=vol, base_cells=2,
+                                                  max_depth=1, degree=1), vol)
+        bound = OCTREE_BYTES_PER_VOXEL * n**3 + OCTREE_FIXED_BYTES
+        assert 4 * n**3 <= peak <= bound, (n, peak, bound)  # >=: the int32 table
+        assert peak < OLD_OCTREE_BYTES_PER_VOXEL * n**3 / 4, (n, peak / n**3)
+        peaks.append(peak)
+    assert peaks[1] / peaks[0] <= 1.1 * 8, peaks

@@ -162,6 +162,19 @@ class _Fitter:
         self.batch = int(min(64, max(8, BATCH_SLOTS // self.width)))
 
 
+def _summed_volume(occ: np.ndarray) -> np.ndarray:
+    """The summed-volume table ``(nx+1, ny+1, nz+1)`` of a bool grid (a zero border,
+    then the counts of occupied voxels below each corner), summed in place one axis at a
+    time in int32 (int64 only where the count could pass 2^31 - 1): 4 bytes a voxel,
+    not the 32 of three int64 cumulative sums."""
+    dt = np.int32 if occ.size < np.iinfo(np.int32).max else np.int64
+    t = np.zeros(tuple(np.asarray(occ.shape) + 1), dt)
+    t[1:, 1:, 1:] = occ
+    for ax in range(3):
+        np.cumsum(t, axis=ax, out=t)
+    return t
+
+
 class _Occupied:
     """Whether a box overlaps a voxel of positive density: a summed-volume table of the
     occupancy (`Volume` given), else whether it holds a positive-weight sample."""
@@ -170,13 +183,10 @@ class _Occupied:
         self.pts = pts_np[w_np > 0]
         self.table = None
         if volume is not None:
-            occ = np.asarray(volume.density) > 0
-            self.shape = np.asarray(occ.shape)
+            self.table = _summed_volume(np.asarray(volume.density) > 0)
+            self.shape = np.asarray(self.table.shape) - 1
             self.lo = np.asarray(volume.bbox_min, np.float64)
             self.vs = (np.asarray(volume.bbox_max, np.float64) - self.lo) / self.shape
-            t = np.zeros(tuple(self.shape + 1), np.int64)
-            t[1:, 1:, 1:] = occ.cumsum(0).cumsum(1).cumsum(2)
-            self.table = t
 
     def __call__(self, lo, hi) -> np.ndarray:
         """``(P,)`` bool for the open boxes ``(lo, hi)`` ``(P, 3)``."""
