@@ -42,7 +42,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from shfit._internal.chunks import pad_rows
 from shfit._internal.constants import FOUR_PI
+from shfit._internal.parallel import sharded, sharded_chunks, shards
 from shfit.core.camera import Camera
 from shfit.core.volume import Volume, default_step, is_concrete
 from shfit.scene.lighting import Environment, project_sh, sh_radiance
@@ -212,25 +214,44 @@ def relight(images: TransferImages, light_sh: Float[Array, "K 3"] | Environment,
 
 def _march_all(volume, rays: Rays, h, chunk):
     """Pass 1 over all chunks: ``tau (n_pix,)`` and the packed samples
-    ``(pix (M,), step (M,), w (M,))``, numpy arrays."""
+    ``(pix (M,), step (M,), w (M,))``, numpy arrays. Under a mesh of ``D > 1`` devices
+    (`shfit.app.parallel`) ``D`` chunks are marched at once, one per device
+    (`_record_sharded`; the chunk count padded with empty rays, ``t_end = t_start``):
+    each chunk is the one-device loop's, so each ray's samples are unchanged, and only
+    ``D`` chunks' record buffers ``(chunk, max_steps)`` are held at a time."""
     taus, pix, steps, ws = [], [], [], []
     h_arr = jnp.asarray(h, rays.o.dtype)
-    n_chunks = rays.o.shape[0] // chunk
-    shaped = [a.reshape((n_chunks, chunk) + a.shape[1:])
-              for a in (rays.o, rays.d, rays.t_start, rays.t_end)]
-    for c in range(n_chunks):
-        tau, w_buf, i_buf, count = march_record(volume, *(a[c] for a in shaped), h_arr,
-                                                rays.max_steps)
+    D = shards()
+    n_chunks = sharded_chunks(rays.o.shape[0] // chunk)
+    group = D * chunk
+    n = n_chunks * chunk
+    o, d = pad_rows(rays.o, n), pad_rows(rays.d, n)
+    t_start, t_end = pad_rows(rays.t_start, n, 0.0), pad_rows(rays.t_end, n, 0.0)
+    shaped = [a.reshape((n_chunks // D, group) + a.shape[1:]) for a in (o, d, t_start, t_end)]
+    for c in range(n_chunks // D):
+        args = tuple(a[c] for a in shaped)
+        if D > 1:
+            tau, w_buf, i_buf, count = _record_sharded(volume, *args, h_arr, rays.max_steps)
+        else:
+            tau, w_buf, i_buf, count = march_record(volume, *args, h_arr, rays.max_steps)
         taus.append(tau)
         w_np = np.asarray(w_buf)
         r, s = np.nonzero(np.arange(w_np.shape[1])[None, :] < np.asarray(count)[:, None])
-        pix.append(r + c * chunk)
+        pix.append(r + c * group)
         steps.append(np.asarray(i_buf)[r, s])
         ws.append(w_np[r, s])
     tau = np.concatenate([np.asarray(t) for t in taus])[: rays.n_pix]
     pix = np.concatenate(pix)
     keep = pix < rays.n_pix
     return tau, (pix[keep], np.concatenate(steps)[keep], np.concatenate(ws)[keep])
+
+
+@eqx.filter_jit
+def _record_sharded(volume, o, d, t_start, t_end, h, max_steps):
+    """`march_record` of ``D`` chunks at once, one per device of the mesh in context
+    (`shfit._internal.parallel.sharded`): the chunks' buffers concatenated."""
+    return sharded(lambda o, d, ts, te: march_record(volume, o, d, ts, te, h, max_steps),
+                   "split", o, d, t_start, t_end)
 
 
 @jax.jit

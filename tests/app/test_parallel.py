@@ -3,7 +3,8 @@
 One subprocess with 4 simulated CPU devices (``XLA_FLAGS`` set before jax is imported)
 computes each sharded kernel twice, with no mesh and under the mesh of
 ``[parallel] devices = 4``, and compares: the fused march (`render_image`, a dense grid;
-`bare_march`), the reference (`render_reference`), the dense sweep
+`bare_march`), the two-pass march (``fused=False``: its pass 1, `march_record`, and the
+reference's), the reference (`render_reference`), the dense sweep
 (`dense_grid_sweep`), the bounce sweep (`bounce`), the visibility (`transfer_at`), the
 global fit (`fit_polynomial`) and the local fit's assembly (`fit_local`). Counts are
 chosen not to be multiples of devices x chunk (143 pixels in chunks of 32: 5 chunks,
@@ -79,6 +80,7 @@ SCRIPT = textwrap.dedent(r"""
     def run():
         r = {}
         r["march"] = render_image(vol, grid, light, cam, chunk=32)
+        r["packed"] = render_image(vol, grid, light, cam, chunk=32, fused=False)
         r["bare"] = bare_march(vol, cam, chunk=32)
         r["reference"] = render_reference(vol, light, cam, directions=32, chunk=32)
         r["sweep"] = dense_grid_sweep(vol, 8, 2, directions=23)
@@ -125,7 +127,7 @@ def test_sharded_equals_one_device_and_bad_input():
     assert r["record"] == {"count": 4, "kinds": ["cpu"], "platform": "cpu", "processes": 1}
     assert all(r["finite"].values()), r["finite"]
     err = r["err"]
-    for k in ("march", "bare", "reference", "visibility"):
+    for k in ("march", "packed", "bare", "reference", "visibility"):
         assert err[k] <= ROWS_RTOL, (k, err[k])
     for k in ("sweep", "bounce"):
         assert err[k] <= SUM_RTOL, (k, err[k])
