@@ -1,4 +1,5 @@
-"""SH transfer by ray marching (shfit.transport.visibility; the dense grids: tests/fields/test_dense.py).
+"""SH transfer by ray marching (shfit.transport.visibility; the dense grids:
+tests/fields/test_dense.py).
 
 Invariants checked: the optical depth of a Gaussian blob matches its closed form (erf)
 to the trilinear interpolation error of the voxelised blob; the transfer vector is
