@@ -297,10 +297,104 @@ def block_bounces(name) -> list[str]:
             f"{m.get('dtype', '?')}; each cloud's commit and load in its own `machine`."]
 
 
+# --------------------------------------------------------------------------------------
+# bench_scale
+
+#: The image errors the scale block shows (those the series measured among them).
+SCALE_FLIPS = ("0.02", "0.03")
+#: The methods in the scale block's storage table, in order.
+SCALE_METHODS = ("dense", "tucker", "local", "octree", "global", "exact_sh")
+
+
+def _scale_cell(e) -> str:
+    if not e:
+        return ""
+    if e.get("bracketed"):
+        return fbytes(e.get("storage_bytes"))
+    if e.get("side") == "above":
+        return "<= " + fbytes((e.get("bound") or {}).get("storage_bytes"))
+    return "none"
+
+
+def block_scale(_name) -> list[str]:
+    """bench_scale: the answer to the paper's claim, each method's storage at equal FLIP
+    against the cloud's size, and every stage's log-log slope against occupied voxels."""
+    _path, d = P.result("bench_scale")
+    if d is None:
+        return missing("bench_scale")
+    out = [f"- {a['text']}" for a in d.get("answer", {}).values() if a.get("verdict")]
+    flips = [t for t in SCALE_FLIPS if t in map(str, d.get("flips", []))]
+    for cloud, c in d.get("clouds", {}).items():
+        lv = c["levels"]
+        for t in flips:
+            head = ["method"] + [f"{x['level']} ({x['occupied_voxels'] / 1e6:.2g} M occ.)"
+                                 for x in lv] + ["slope vs voxels"]
+            rows = []
+            for m in SCALE_METHODS:
+                cells = [_scale_cell(x["fronts"].get(m, {}).get(t)) for x in lv]
+                if not any(cells):
+                    continue
+                sl = (c["slopes"]["at_flip"].get(m, {}).get(t, {})
+                      .get("storage_bytes", {}).get("vs_voxels"))
+                rows.append([m] + cells + [fnum(sl, ".2f")])
+            out += ["", f"Storage at FLIP {t}, {cloud} cloud (each method's front"
+                    " interpolated log-log; `<=`: every point is better, the smallest"
+                    " bounds it; `none`: no point reaches it):", "", *table(head, rows)]
+        rows = []
+        for n, sl in c["slopes"]["stages"].items():
+            key = "compute_s" if sl.get("compute_s", {}).get("vs_occupied") is not None \
+                else "seconds"
+            rows.append([n, fnum(sl[key]["vs_occupied"], ".2f")
+                         + ("" if key == "compute_s" else " (with compiles)"),
+                         fnum(sl["added_rss_bytes"]["vs_occupied"], ".2f"),
+                         fnum(sl["peak_rss_bytes"]["vs_occupied"], ".2f")])
+        peaks = ", ".join(
+            f"{x['level']} " + fbytes(max((st.get("peak_rss_bytes") or 0)
+                                          for st in x["stages"].values()))
+            for x in lv)
+        out += ["", f"Per stage, {cloud} cloud: log-log slope against occupied voxels of"
+                " the stage's time (the method's precompute + render, compiles excluded)"
+                " and of the resident memory it added and peaked at; the largest stage"
+                f" peak per size: {peaks}.", "",
+                *table(["stage", "time slope", "added RSS slope", "peak RSS slope"], rows)]
+    commits = ", ".join(f"`{c[:9]}`" for c in d.get("commits", []) if c) or "-"
+    out += ["", source_line("bench_scale", d)
+            + f" Points measured at {commits}; images {d.get('size')}x{d.get('size')},"
+            f" {d.get('directions')} reference and visibility directions,"
+            f" {d.get('samples')} samples, {d.get('machine', {}).get('dtype', '?')}."]
+    return out
+
+
+def block_devices(_name) -> list[str]:
+    """bench_devices: each workload's time on one and two CPU devices and the speed-up,
+    per size, against issue 22's target."""
+    _path, d = P.result("bench_devices")
+    if d is None:
+        return missing("bench_devices")
+    target, work = d.get("target_speedup"), d.get("target_work", [])
+    rows = []
+    for r in d.get("rows", []):
+        runs = r["runs"]
+        for w, sp in r["speedup"].items():
+            ok = (r.get("target") or {}).get(w)
+            rows.append([f"{r['resolution']}^3", w,
+                         fnum(runs["1dev_threads"][w]["run_s"], ".3f"),
+                         fnum(runs["1dev"][w]["run_s"], ".3f"),
+                         fnum(runs["2dev"][w]["run_s"], ".3f"),
+                         f"{sp['vs_1dev']:.2f}x", f"{sp['vs_1dev_threads']:.2f}x",
+                         reached(ok) if w in work else "-"])
+    head = ["size", "work", "1 device, XLA threads s", "1 device s", "2 devices s",
+            "speed-up", "vs threaded", f"target >= {fnum(target)}x"]
+    return [f"Median of {d.get('repeats')} compiled calls per configuration, each in its"
+            " own process (`--xla_force_host_platform_device_count`; one device with"
+            " Eigen single-threaded is about one core):", "",
+            *table(head, rows, "ll" + "r" * 6), "", source_line("bench_devices", d)]
+
+
 #: The results the blocks read (the provenance table lists them in this order).
 SOURCES = ("bench_paper", "bench_vs_mitsuba", "bench_render", "bench_speed_error",
            "bench_speed_error_wdas", "bench_speed_error_smoke", "bench_bounces",
-           "default_metrics")
+           "bench_scale", "bench_devices", "default_metrics")
 
 #: Block name -> (generator, the results it reads).
 BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
@@ -315,5 +409,7 @@ BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
     "speed_error_wdas": (block_speed_error, ("bench_speed_error_wdas",)),
     "speed_error_smoke": (block_speed_error, ("bench_speed_error_smoke",)),
     "bounces": (block_bounces, ("bench_bounces",)),
+    "scale": (block_scale, ("bench_scale",)),
+    "devices": (block_devices, ("bench_devices",)),
     "provenance": (block_provenance, SOURCES),
 }

@@ -17,7 +17,9 @@ directions) and the global fit (`fit_polynomial`, degree 4, 400k points, 16 valu
 Times: median of `REPEATS` compiled calls, the first call's compile time apart
 (`_common.timed`).
 
-    python -m experiments.bench_devices [--quick]   # experiments/results/bench_devices.json
+    python -m experiments.bench_devices [--quick] [--res R]
+    # experiments/results/bench_devices.json: per size each configuration's times, the
+    # speed-ups and whether the march and the sweep reach `TARGET_SPEEDUP`
 """
 
 from __future__ import annotations
@@ -29,6 +31,10 @@ import subprocess
 import sys
 
 REPEATS = 3
+#: Issue 22's target: two CPU devices give at least this speed-up on `TARGET_WORK` (at
+#: 256^3, against one single-threaded device).
+TARGET_SPEEDUP = 1.6
+TARGET_WORK = ("march", "sweep")
 CONFIGS = {"1dev_threads": (1, False), "1dev": (1, True), "2dev": (2, True)}
 
 
@@ -123,8 +129,12 @@ def main(argv=None) -> int:
                   f"  1dev {runs['1dev'][w]['run_s']:.3f} s  2dev {t2:.3f} s"
                   f"  speed-up {speed[w]['vs_1dev']:.2f}x"
                   f" ({speed[w]['vs_1dev_threads']:.2f}x vs threaded)", flush=True)
-        rows.append({"resolution": res, "runs": runs, "speedup": speed})
-        write_json(path, {"facts": finish_facts(facts), "repeats": REPEATS, "rows": rows})
+        rows.append({"resolution": res, "runs": runs, "speedup": speed,
+                     "target": {w: speed[w]["vs_1dev"] >= TARGET_SPEEDUP
+                                for w in TARGET_WORK}})
+        write_json(path, {"machine": finish_facts(facts), "repeats": REPEATS,
+                          "target_speedup": TARGET_SPEEDUP, "target_work": list(TARGET_WORK),
+                          "rows": rows})
     print(f"wrote {path}")
     return 0
 

@@ -320,3 +320,44 @@ def test_paper_targets_with_field_targets(report, tmp_path):
                                   storage_dtype="float16", strategy=None,
                                   weights="views")) == \
         "Tucker rank 8x8x8x6 of the 64-node swept grid, float16, views-weighted"
+
+
+def test_scale_from_json(report, tmp_path):
+    """bench_scale's block: the answers that have a verdict, storage at equal FLIP per
+    method and size (interpolated, a bound, or none), and the per-stage slopes."""
+    def front(**kw):
+        return {"0.02": kw}
+
+    def level(name, occ, fronts):
+        return dict(level=name, occupied_voxels=occ, fronts=fronts,
+                    stages={"reference": dict(peak_rss_bytes=1.5e9)})
+
+    lv = [level("64", 48_000, dict(dense=front(bracketed=True, storage_bytes=392_000),
+                                   tucker=front(bracketed=False, side="above",
+                                                bound=dict(storage_bytes=4400)),
+                                   local=front(bracketed=False, side="below"))),
+          level("128", 400_000, dict(dense=front(bracketed=True, storage_bytes=420_000)))]
+    slope = dict(vs_voxels=0.03, vs_occupied=0.031)
+    stages = {"fit local": dict(compute_s=dict(vs_occupied=0.91), added_rss_bytes=slope,
+                                peak_rss_bytes=slope),
+              "scene": dict(compute_s=dict(vs_occupied=None), seconds=dict(vs_occupied=0.5),
+                            added_rss_bytes=slope, peak_rss_bytes=slope)}
+    _write(report, "bench_scale", dict(
+        machine=dict(_machine(), dtype="float32"), flips=[0.02], size=64, directions=128,
+        samples=2000, commits=["a" * 40],
+        answer={"noise@0.02": dict(verdict="no", text="No: the dense grid stays flat."),
+                "noise@0.01": dict(verdict=None, text="not answered")},
+        clouds=dict(noise=dict(levels=lv, slopes=dict(
+            stages=stages, at_flip=dict(dense={"0.02": dict(storage_bytes=slope)}))))))
+    f = _markdown(tmp_path, "scale")
+    assert report.main(["--files", str(f)]) == 0
+    text = f.read_text()
+    assert "- No: the dense grid stays flat." in text and "not answered" not in text
+    assert "| method | 64 (0.048 M occ.) | 128 (0.4 M occ.) | slope vs voxels |" in text
+    assert "| dense | 392.0 kB | 420.0 kB | 0.03 |" in text
+    assert "| tucker | <= 4.4 kB |  | - |" in text
+    assert "| local | none |  | - |" in text
+    assert "| fit local | 0.91 | 0.03 | 0.03 |" in text
+    assert "| scene | 0.50 (with compiles) | 0.03 | 0.03 |" in text
+    assert "largest stage peak per size: 64 1.5 GB, 128 1.5 GB" in text
+    assert "Points measured at `aaaaaaaaa`" in text
