@@ -79,10 +79,18 @@ def _one_line_error(args, capsys) -> str:
     return lines[0]
 
 
+#: ``metrics.json``'s measurements of the process rather than of the result (each
+#: stage's seconds and resident memory, the run's peak, the estimate made from the
+#: resident memory at the start): like the timings, no two runs share them.
+MEASURED = frozenset({"stages", "peak_rss_bytes", "peak_rss_stage", "estimate"})
+
+
 def _without_timings(x):
-    """``x`` less its timing fields (every ``*_s`` key), which no two runs share."""
+    """``x`` less its timing fields (every ``*_s`` key) and the process's measurements
+    (`MEASURED`), which no two runs share."""
     if isinstance(x, dict):
-        return {k: _without_timings(v) for k, v in x.items() if not k.endswith("_s")}
+        return {k: _without_timings(v) for k, v in x.items()
+                if not k.endswith("_s") and k not in MEASURED}
     if isinstance(x, list):
         return [_without_timings(v) for v in x]
     return x

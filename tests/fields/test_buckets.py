@@ -19,6 +19,9 @@ from shfit.scene import scenes
 #: float32 normal equations against float64 lstsq on a well-conditioned degree-2 basis:
 #: the Gram's condition (~1e2 here) times float32 round-off (6e-8), with margin.
 TOL_LSTSQ_F32 = 1e-4
+#: One evaluation compiled for two batch shapes: a few float32 ulps (2^-23 = 1.2e-7) of
+#: the largest value (seen: 1 ulp on an AMD EPYC, 0 on the machine the test was written on).
+TOL_SHAPES = 4 * 2.0 ** -23
 
 
 @contextlib.contextmanager
@@ -68,9 +71,16 @@ def test_nearby_sample_counts_share_the_fit_and_eval_programs(samples):
 
 
 def test_padded_evaluation_is_each_points_own(samples):
+    """Within one bucket (one compiled program) a point's value does not depend on the
+    rest of the batch or the padding: bit for bit. Across buckets (7 points against 220,
+    padded to 224) XLA vectorises a different shape, so the values agree to float32
+    round-off (`TOL_SHAPES`)."""
     _, pts, vals = samples
     f = fit_polynomial(pts, vals, 2)
-    np.testing.assert_array_equal(np.asarray(f.eval(pts[:7])), np.asarray(f.eval(pts))[:7])
+    np.testing.assert_array_equal(np.asarray(f.eval(pts[:197])),
+                                  np.asarray(f.eval(pts[:200]))[:197])  # both bucket 208
+    np.testing.assert_allclose(np.asarray(f.eval(pts[:7])), np.asarray(f.eval(pts))[:7],
+                               rtol=0, atol=TOL_SHAPES * float(np.abs(f.eval(pts)).max()))
 
 
 def test_nearby_point_counts_share_the_transfer_program(samples):
