@@ -386,8 +386,8 @@ def block_devices(_name) -> list[str]:
     head = ["size", "work", "1 device, XLA threads s", "1 device s", "2 devices s",
             "speed-up", "vs threaded", f"target >= {fnum(target)}x"]
     return [f"Median of {d.get('repeats')} compiled calls per configuration, each in its"
-            " own process (`--xla_force_host_platform_device_count`; one device with"
-            " Eigen single-threaded is about one core):", "",
+            " own process (`--xla_force_host_platform_device_count`; *1 device*: Eigen"
+            " single-threaded, `--xla_cpu_multi_thread_eigen=false`):", "",
             *table(head, rows, "ll" + "r" * 6), "", source_line("bench_devices", d)]
 
 

@@ -3,7 +3,10 @@
 Each configuration runs in its own subprocess (``XLA_FLAGS`` must be set before jax is
 imported): ``--xla_force_host_platform_device_count=N`` makes N host devices, and
 ``--xla_cpu_multi_thread_eigen=false`` keeps XLA's Eigen kernels (dots, convolutions)
-on the calling thread, so that one device means about one core. Three configurations:
+on the calling thread. It does not make one device one core: XLA's CPU backend still
+splits its other kernels over its own thread pool (the one-device march and sweep were
+seen at 1.75-1.8 cores of the 2 at 256^3), which is why two devices on two cores gain
+little or lose (experiments/README.md, bench_devices). Three configurations:
 ``1dev_threads`` (one device, XLA's default threading: what a user gets today),
 ``1dev`` (one device, single-threaded Eigen) and ``2dev`` (two devices, single-threaded
 Eigen, under ``[parallel] devices = 2``). The speed-up reported is ``1dev / 2dev`` and
