@@ -340,6 +340,10 @@ def block_scale(_name) -> list[str]:
             out += ["", f"Storage at FLIP {t}, {cloud} cloud (each method's front"
                     " interpolated log-log; `<=`: every point is better, the smallest"
                     " bounds it; `none`: no point reaches it):", "", *table(head, rows)]
+        if len(lv) < 2:
+            out += ["", f"{cloud} cloud: one size measured ({lv[0]['level'] if lv else '-'}),"
+                    " so no slopes."]
+            continue
         rows = []
         for n, sl in c["slopes"]["stages"].items():
             key = "compute_s" if sl.get("compute_s", {}).get("vs_occupied") is not None \
