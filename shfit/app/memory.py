@@ -67,10 +67,12 @@ def reset_peak() -> bool:
         return False
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False)
 class Peak:
     """The peak RSS of a `peak_during` block: ``bytes`` (set when the block ends) and
-    ``exact`` (the kernel's high-water mark over exactly the block)."""
+    ``exact`` (the kernel's high-water mark over exactly the block). Compared by identity:
+    two nested blocks often share their peak, and each must leave the list of open blocks
+    as itself."""
 
     bytes: int = 0
     exact: bool = False

@@ -51,3 +51,28 @@ def test_a_failing_stage_is_still_recorded():
         raise RuntimeError("inside")
     assert set(stages.records["boom"]) == {"seconds", "peak_rss_bytes", "peak_exact",
                                            "rss_start_bytes"}
+
+
+@pytest.mark.skipif(rss_bytes() is None, reason="needs /proc (Linux)")
+def test_nested_blocks_sharing_a_peak_each_close_themselves():
+    """Three nested blocks whose innermost sets the peak of all three (the two outer ones
+    then hold equal figures, as a benchmark's block around a run's block does): each
+    closes its own entry, every one sees the allocation, and none is left open (the
+    scale series once failed here: blocks were told apart by value)."""
+    from shfit.app.memory import peak_during
+
+    open_before = len(peak_during._open)
+    with peak_during() as a:
+        with peak_during() as b:
+            with peak_during() as c:
+                x = np.ones(ALLOC // 8)
+                x[::512] = 2.0  # touched, so resident
+                del x
+            # a and b now hold c's peak; b then grows past it before it closes
+            y = np.ones(2 * ALLOC // 8)
+            y[::512] = 2.0
+            del y
+    assert len(peak_during._open) == open_before
+    for p in (a, b, c):
+        assert p.bytes >= SEEN_SHARE * ALLOC, p
+    assert a.bytes >= b.bytes >= SEEN_SHARE * 2 * ALLOC, (a, b)
