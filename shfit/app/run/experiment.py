@@ -132,8 +132,12 @@ def _run_stages(cfg: Config, out: Path, toml_text: str, stages: Stages, cache: C
         for line in (scene_note(setup.scene), loaded_note(setup.scene, est)):
             if line:
                 stages.note(line)
-    (out / "images").mkdir(parents=True, exist_ok=True)
+    # config.toml first: a run killed at any point leaves a folder that is empty or
+    # holds its config.toml, which a rerun of the same config resumes into
+    # (`_check_out_dir`; images/ alone would read as a foreign folder)
+    out.mkdir(parents=True, exist_ok=True)
     atomic_write(out / "config.toml", toml_text)
+    (out / "images").mkdir(exist_ok=True)
     with stages.stage("probes"):
         setup = setup.with_probes(cache)
     if cfg.render.bounces > 1:
