@@ -62,12 +62,15 @@ def _wdas():
     return normalized_box(y_up_to_z_up(load_volume(C.WDAS)))
 
 
-def measure(scene: str, g: float, bounces: int, seeds: int, spp: int,
-            grid: int | None = None) -> dict:
+def measure(scene: str, g: float, bounces, seeds: int, spp: int,
+            grid: int | None = None, albedo: float | None = None) -> dict:
+    from shfit.core.metrics import image_error
     from shfit.interop import mitsuba as sm
     from shfit.transport.sun import Sun
 
     vol = T.ms_scene(scene, _wdas)
+    if albedo is not None:
+        vol = vol.replace(albedo=albedo)
     env, sun = T.agreement_sky(sun=False), Sun(T.SUN_DIR, T.SUN_IRRADIANCE)
     cam = T.agreement_camera(T.MS_SMALL)
     t0 = time.perf_counter()
@@ -76,7 +79,8 @@ def measure(scene: str, g: float, bounces: int, seeds: int, spp: int,
                                    phase_g=g, sun=sun)
     t1 = time.perf_counter()
     s = np.asarray(sm.render_mitsuba_seeds(vol, env, cam, spp=spp, seeds=range(seeds),
-                                           variant=T.VARIANT, max_depth=bounces + 1,
+                                           variant=T.VARIANT,
+                                           max_depth=-1 if bounces == "all" else bounces + 1,
                                            phase_g=g, sun=sun), np.float64)
     t2 = time.perf_counter()
     mean, se = s.mean(0), s.std(0, ddof=1) / np.sqrt(s.shape[0])
@@ -88,9 +92,21 @@ def measure(scene: str, g: float, bounces: int, seeds: int, spp: int,
     b0 = T.reference_budget(ours, foot_abs)
     need = np.sqrt(np.maximum((diff / T.Z_PASS) ** 2 - se**2, 0.0))
     a = np.maximum(need - b0, 0.0) / B
+    # the image's own error beside Mitsuba's noise: mean |diff| / mean over the covered
+    # pixels against its expectation from the seeds' standard error (sqrt(2/pi) se),
+    # HDR-FLIP against Mitsuba's mean, and one half of the seeds against the other
+    half = s.shape[0] // 2
+    m = float(np.mean(ours[covered]))
+    flip = float(image_error(ours, mean)[0]["flip"])
+    noise_flip = float(image_error(s[:half].mean(0), s[half:].mean(0))[0]["flip"]) \
+        if half else float("nan")
     return {
         "scene": scene, "g": g, "bounces": bounces, "seeds": seeds, "spp": spp,
+        "albedo": float(np.asarray(vol.albedo).reshape(-1)[0]),
         "grid": grid or list(vol.shape),
+        "mean_abs_rel": float(np.mean(np.abs(diff[covered]))) / m,
+        "noise_mean_abs_rel": float(np.sqrt(2 / np.pi) * np.mean(se[covered])) / m,
+        "flip": flip, "noise_flip_halves": noise_flip,
         "global": float(np.sum(diff[covered])) / total_bl,
         "global_se": float(np.sqrt(np.sum(se[covered] ** 2))) / total_bl,
         "per_pixel": float(np.percentile(a[covered], PASS_QUANTILE)),
@@ -107,7 +123,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--g", default="0,0.6,-0.3", help="HG g values (comma list)")
     ap.add_argument("--scenes", default=None, help="comma list (default: all three)")
-    ap.add_argument("--bounces", default="2,8", help="N values (comma list)")
+    ap.add_argument("--bounces", default="2,8",
+                    help="N values (comma list; \"all\": converged, max_depth = -1)")
+    ap.add_argument("--albedo", type=float, default=None,
+                    help="the scenes' albedo (default: theirs, 0.99)")
+    ap.add_argument("--name", default=None, help="results file name (default: by --grid)")
     ap.add_argument("--grid", type=int, default=None, help="bounce grid nodes a side")
     args = ap.parse_args(argv)
     facts = C.machine_facts()
@@ -122,16 +142,19 @@ def main(argv=None) -> int:
             C.log(f"{scene}: skipped ({type(e).__name__}: {e})")
             continue
         for g in (float(x) for x in args.g.split(",")):
-            for n in (int(x) for x in args.bounces.split(",")):
-                r = measure(scene, g, n, args.seeds, spp, args.grid)
+            for n in (x if x == "all" else int(x) for x in args.bounces.split(",")):
+                r = measure(scene, g, n, args.seeds, spp, args.grid, args.albedo)
                 rows.append(r)
-                C.log(f"{scene:14s} g={g:<4} N={n}: global {r['global']:+.4f} "
-                      f"(se {r['global_se']:.4f}), per pixel {r['per_pixel']:.3f}, "
-                      f"bounces left out {r['sensitivity']:+.3f}  "
-                      f"[{r['ours_s']:.0f} s + Mitsuba {r['mitsuba_s']:.0f} s]")
+                C.log(f"{scene:14s} g={g:<4} a={r['albedo']} N={n}: global"
+                      f" {r['global']:+.4f} (se {r['global_se']:.4f}), per pixel"
+                      f" {r['per_pixel']:.3f}, bounces left out {r['sensitivity']:+.3f};"
+                      f" mean|diff|/mean {r['mean_abs_rel']:.4f} (noise"
+                      f" {r['noise_mean_abs_rel']:.4f}), FLIP {r['flip']:.4f} (halves"
+                      f" {r['noise_flip_halves']:.4f})  [{r['ours_s']:.0f} s + Mitsuba"
+                      f" {r['mitsuba_s']:.0f} s]")
     out = {"machine": C.finish_facts(facts), "pass_quantile": PASS_QUANTILE,
            "bounce_floor": BOUNCE_FLOOR, "rows": rows}
-    name = "mitsuba_allowances" + (f"_grid{args.grid}" if args.grid else "")
+    name = args.name or "mitsuba_allowances" + (f"_grid{args.grid}" if args.grid else "")
     path = C.results_path(name, args.quick)
     C.write_json(path, out)
     C.log(f"wrote {path}")

@@ -97,7 +97,16 @@ Sections and keys (defaults in brackets):
     ``bounces`` [1]: scattering events per light path (1 is single scattering; ``N > 1``
     adds bounces 2..N from a dense multiple-scattering grid, `shfit.fields.multiscatter`; with
     ``phase_g != 0`` by the similarity relation there; a scalar albedo only: an RGB
-    albedo is refused).
+    albedo is refused), or ``"all"``: every bounce, the converged solution of
+    ``(I − K) u = K t`` (`shfit.fields.msolve`) to the relative residual ``ms_tol``
+    [1e-3] (in ``(0, 0.1]``) within ``ms_max_iter`` [200] sweeps (a solve that stops
+    short warns with the residual reached and keeps its best iterate), by
+    ``ms_solver`` ["gmres"]: ``"gmres"``, ``"bicgstab"``, ``"neumann"`` or
+    ``"extrapolated"``; ``ms_resolution`` [32]: the methods' multiple-scattering grid
+    (an int along the longest axis or ``[gx, gy, gz]``; its own key, so that sweeping
+    ``[dense] resolution`` moves the dense method alone: the dense grid carries the
+    bounces resampled at its nodes), the reference's grid twice as fine along each
+    axis, at most the volume's own voxels.
 ``[probes]``
     ``count`` [2000]: probe points (drawn proportional to density) for the field error;
     ``seed`` [1].
@@ -146,6 +155,7 @@ from pathlib import Path
 from typing import Any
 
 from shfit.app.models import MODELS
+from shfit.fields.msolve import SOLVERS as MS_SOLVERS
 from shfit.scene.scenes import SCENE_KINDS
 
 __all__ = [
@@ -295,7 +305,16 @@ class RenderConfig:
     reference_directions: int = F(512, **_range(4, 65536))
     methods: tuple[str, ...] = F(("reference", "exact_sh", "dense", "fitted"),
                                  **_choice("reference", "exact_sh", "dense", "fitted"))
-    bounces: int = F(1, **_range(1, 64))
+    bounces: int | str = F(1, **_range(1, 64))
+    ms_resolution: int | tuple[int, int, int] = F(32, **_range(2, 1024))
+    ms_solver: str = F("gmres", **_choice(*MS_SOLVERS))
+    ms_tol: float = F(1e-3)
+    ms_max_iter: int = F(200, **_range(1, 100_000))
+
+    @property
+    def scatters(self) -> bool:
+        """Whether bounces beyond the first are rendered (``bounces = "all"`` or > 1)."""
+        return self.bounces == "all" or self.bounces > 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -558,7 +577,14 @@ def _validate_lighting(cfg: Config, source: str):
         if not any(v != 0 for v in lc.sun_dir):
             raise ConfigError(f"{source}: [light] sun_dir: must be a non-zero direction"
                               " (towards the sun) when sun_mode = 'direct'")
-    if cfg.render.bounces > 1:
+    rc = cfg.render
+    if isinstance(rc.bounces, str) and rc.bounces != "all":
+        raise ConfigError(f"{source}: [render] bounces: expected an integer 1..64 or"
+                          f" \"all\", got {rc.bounces!r}")
+    if not 0.0 < rc.ms_tol <= 0.1:
+        raise ConfigError(f"{source}: [render] ms_tol: {rc.ms_tol!r} is outside (0, 0.1]"
+                          " (the converged bounces' relative residual)")
+    if rc.scatters:
         a = cfg.scene.albedo
         if isinstance(a, tuple) and len(set(a)) > 1:
             raise ConfigError(f"{source}: [scene] albedo: bounces > 1 needs one albedo for"

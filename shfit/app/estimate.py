@@ -55,6 +55,7 @@ from shfit.app.cache import format_bytes
 from shfit.app.config import Config
 from shfit.app.memory import available_bytes, rss_bytes
 from shfit.app.models import MODELS
+from shfit.fields.multiscatter import OD_CACHE_BYTES
 
 __all__ = ["StageEstimate", "Estimate", "estimate_run", "check_memory", "MARGIN"]
 
@@ -132,11 +133,17 @@ FIXED_SECONDS = {"scene": 0.2, "probes": 3.0, "multiple scattering": 6.0,
                  "fit global": 4.0, "fit local": 10.0, "fit tucker": 15.0, "fit": 10.0,
                  "write": 1.0, "viewer": 2.0}
 
+#: ``bounces = "all"``: the Krylov basis held at most (`shfit.fields.msolve`'s GMRES
+#: restart) and the sweeps a converged solve takes per grid, about (measured on the
+#: default scene: 8 to the residual 1e-3, experiments/results/bench_bounces.md).
+GMRES_RESTART = 20
+MS_SWEEPS_ALL = 12
+
 #: Which config keys lower each stage's size-dependent memory (the refusal names those
 #: of the stages that dominate).
 _KEYS = {"scene": ("[scene] resolution",),
          "probes": ("[scene] resolution",),
-         "multiple scattering": ("[dense] resolution", "[render] bounces"),
+         "multiple scattering": ("[render] ms_resolution", "[render] bounces"),
          "reference": ("[camera] width/height", "[render] step",
                        "[render] reference_directions"),
          "exact_sh": ("[camera] width/height", "[render] step"),
@@ -263,16 +270,30 @@ def _stage_model(name: str, cfg: Config, shape, occupied: int) -> tuple[int, int
         return copies["probes"] * D + table, 0, \
             cfg.probes.count * vis_dirs * shadow_steps * 13  # 12 views + the exact transfer
     if name == "multiple scattering":
-        ref = tuple(min(v, 2 * r) for v, r in zip(shape, dense, strict=True))
+        ms = tuple(min(int(v), r) for v, r in zip(shape, _scaled(cfg.render.ms_resolution,
+                                                                   shape), strict=True))
+        Gm = int(np.prod(ms))
+        ref = tuple(min(v, 2 * r) for v, r in zip(shape, ms, strict=True))
         Gr = int(np.prod(ref))
-        grids = (Gr + G) * K * 4
+        grids = (Gr + Gm) * K * 4
+        sub_m = max(1.0, n_long / max(ms) / cfg.visibility.step)
+        sub_r = max(1.0, n_long / max(ref) / cfg.visibility.step)
         # each bounce's grid, the diffuse and forward sums, the sweep's copies: the
         # stage measured (bounces + 9) reference grids at its peak and left (bounces + 7)
-        # resident (at 32^3 and 64^3, bounces = 3)
-        sub_r = max(1.0, n_long / max(ref) / cfg.visibility.step)
-        return (copies["multiple scattering"] * D + (cfg.render.bounces + 9) * grids), \
-            (cfg.render.bounces + 7) * grids, \
-            cfg.render.bounces * vis_dirs * (Gr * sub_r + G * sub)
+        # resident (at 32^3 and 64^3, bounces = 3). For "all", the solver's Krylov basis
+        # (GMRES_RESTART copies of the reference grid at most) replaces the bounces'
+        # grids, and its sweeps are about MS_SWEEPS_ALL.
+        if cfg.render.bounces == "all":
+            held, kept, sweeps = GMRES_RESTART, 9, MS_SWEEPS_ALL
+        else:
+            held = sweeps = cfg.render.bounces
+            kept = held + 7
+        # and the reference operator's kept optical depths (`OD_CACHE_BYTES` at most)
+        od = vis_dirs * Gr * 4
+        od = od if od <= OD_CACHE_BYTES else 0
+        return (copies["multiple scattering"] * D + (held + 9) * grids + od), \
+            kept * grids, \
+            sweeps * vis_dirs * (Gr * sub_r + Gm * sub_m)
     if name == "reference":
         dirs = cfg.render.reference_directions
         return (copies["reference"] * D + BYTES_PER_CAMERA_SAMPLE * cam_samples

@@ -115,15 +115,17 @@ from jaxtyping import Array, Float
 from shfit._internal.constants import FOUR_PI
 from shfit._internal.parallel import pad_to_shards, sharded, shards
 from shfit.core.sh import sphere_rule
-from shfit.core.volume import Volume, default_step, flat_lookup, padded_flat, ray_box
+from shfit.core.volume import Volume, default_step, flat_lookup, padded_flat, ray_box, trilinear
 from shfit.fields.base import DenseGrid
+from shfit.fields.msolve import SolveInfo, solve_converged
 from shfit.scene.phase import check_g
 from shfit.transport.sun import SunGrid, SunTransmittance, sun_transmittance_grid
 from shfit.transport.sweep import check_resolution, dense_grid_sweep, grid_points
 from shfit.transport.visibility import DEFAULT_DIRECTIONS
 
-__all__ = ["bounce", "Bounces", "SunFittedBounces", "bounces_transfer", "reduced_medium",
-           "multiple_scattering", "scalar_albedo", "ms_fields"]
+__all__ = ["bounce", "bounce_operator", "check_bounces", "Bounces", "SunFittedBounces",
+           "bounces_transfer", "reduced_medium", "multiple_scattering", "scalar_albedo",
+           "ms_fields", "OD_CACHE_BYTES"]
 
 
 class SunFittedBounces(SunTransmittance):
@@ -162,10 +164,50 @@ def _seg_weights(od):
     return a, b
 
 
-def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha):
+def _axis_frame(volume, res, axis, dt):
+    """The nodes of ``res`` in the frame of dominant axis ``axis``: ``(cell, perm, g, st)``
+    (the cell size, the axis order, the nodes ``(ra, rb, rc, 3)`` and their voxel
+    coordinates ``(3, n)``)."""
+    lo = volume.bbox_min
+    cell = (volume.bbox_max - lo) / jnp.asarray(res, dt)
+    perm = (axis,) + tuple(a for a in range(3) if a != axis)
+    g = grid_points(volume, res).astype(dt).transpose(perm + (3,))
+    st = ((g - lo) / volume.voxel_size - 0.5).reshape(-1, 3).T
+    return cell, perm, g, st
+
+
+def _segment_od(volume, flat, res, axis, d, step, frame):
+    """The optical depth of each node's segment towards ``d`` (to the next node slice
+    along ``axis``, or the box's exit): ``(ra, rb, rc)``, by midpoint substeps through
+    the density."""
+    cell, perm, g, st = frame
+    dt = d.dtype
+    ra, rb, rc = (res[a] for a in perm)
+    delta = cell[axis] / jnp.abs(d[axis])
+    _, tf = ray_box(g, d, volume.bbox_min, volume.bbox_max)
+    seg_len = jnp.clip(jnp.minimum(tf, delta), 0.0, None).reshape(-1)
+    n_sub = jnp.ceil(delta / step).astype(jnp.int32)
+    hs = seg_len / n_sub.astype(dt)
+    dvs = jnp.broadcast_to((d / volume.voxel_size)[:, None], st.shape)
+
+    def sub(j, acc_s):
+        return acc_s + hs * flat_lookup(flat, volume.shape, st, dvs, (j + 0.5) * hs)
+
+    od = volume.sigma_scale * jax.lax.fori_loop(0, n_sub, sub, jnp.zeros(ra * rb * rc, dt))
+    return od.reshape(ra, rb, rc)
+
+
+def _od_axis(volume, flat, res, axis, dirs, step):
+    """`_segment_od` for each of the directions ``dirs (G, 3)``: ``(G, ra, rb, rc)``."""
+    frame = _axis_frame(volume, res, axis, dirs.dtype)
+    return jax.lax.map(lambda d: _segment_od(volume, flat, res, axis, d, step, frame), dirs)
+
+
+def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha, ods=None):
     """``Σ_d w_d I_d`` for the directions ``dirs (G, 3)`` of dominant axis ``axis``
     (``trans (gx, gy, gz, C)`` the transfer ``t^{(n)}`` at the nodes, ``alpha`` the
-    albedo): ``(gx, gy, gz, C)``."""
+    albedo; ``ods`` the segments' optical depths, `_od_axis`, or None to compute
+    them here): ``(gx, gy, gz, C)``."""
     dt = dirs.dtype
     lo, hi = volume.bbox_min, volume.bbox_max
     cell = (hi - lo) / jnp.asarray(res, dt)
@@ -180,20 +222,14 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha):
     pad = 2
     scale = jnp.asarray(alpha / FOUR_PI, dt)
 
+    frame = (cell, perm, g, st)
+
     def one_dir(acc, xs):
-        d, sign, wd = xs
+        d, sign, wd, od = xs
         delta = cell[axis] / jnp.abs(d[axis])
         _, tf = ray_box(g, d, lo, hi)
-        seg_len = jnp.clip(jnp.minimum(tf, delta), 0.0, None).reshape(-1)
-        n_sub = jnp.ceil(delta / step).astype(jnp.int32)
-        hs = seg_len / n_sub.astype(dt)
-        dvs = jnp.broadcast_to((d / volume.voxel_size)[:, None], st.shape)
-
-        def sub(j, acc_s):
-            return acc_s + hs * flat_lookup(flat, volume.shape, st, dvs, (j + 0.5) * hs)
-
-        od = volume.sigma_scale * jax.lax.fori_loop(0, n_sub, sub, jnp.zeros(ra * rb * rc, dt))
-        od = od.reshape(ra, rb, rc)
+        if ods is None:
+            od = _segment_od(volume, flat, res, axis, d, step, frame)
         alive = (tf > delta).astype(dt)
         up = sign > 0
 
@@ -232,21 +268,26 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha):
         _, I = jax.lax.scan(slice_step, (zero, zero), (od, alive, Sd))
         return acc + wd * flip(I), None
 
-    acc, _ = jax.lax.scan(one_dir, jnp.zeros((ra, rb, rc, C), dt), (dirs, signs, w))
+    acc, _ = jax.lax.scan(one_dir, jnp.zeros((ra, rb, rc, C), dt),
+                          (dirs, signs, w, jnp.zeros(dirs.shape[:1], dt) if ods is None
+                           else ods))
     return acc.transpose(inv + (3,))
 
 
 @functools.partial(jax.jit, static_argnames=("res", "groups"))
-def _bounce_jit(volume, trans, alpha, dirs, weights, step, res, groups):
+def _bounce_jit(volume, trans, alpha, dirs, weights, step, res, groups, ods=None):
     flat = padded_flat(volume.density)
     axes = [axis for axis, _ in groups]
     parts = [(dirs[np.asarray(idx)], weights[np.asarray(idx)]) for _, idx in groups]
+    if ods is not None:
+        parts = [p + (o,) for p, o in zip(parts, ods, strict=True)]
 
     def total(parts):
         out = jnp.zeros_like(trans)
-        for axis, (d, w) in zip(axes, parts, strict=True):
+        for axis, (d, w, *od) in zip(axes, parts, strict=True):
             out = out + _bounce_axis(volume, flat, res, axis, d, jnp.sign(d[:, axis]), w,
-                                     trans, jnp.asarray(step, dirs.dtype), alpha)
+                                     trans, jnp.asarray(step, dirs.dtype), alpha,
+                                     od[0] if od else None)
         return out
 
     if shards() == 1 or dirs.shape[0] < shards():
@@ -254,7 +295,24 @@ def _bounce_jit(volume, trans, alpha, dirs, weights, step, res, groups):
     # Under a mesh: each device sweeps its share of the directions (padded with
     # zero-weight copies), one psum adds the devices' grids.
     return sharded(total, "summed",
-                   [(pad_to_shards(d), pad_to_shards(w, 0.0)) for d, w in parts])
+                   [(pad_to_shards(d), pad_to_shards(w, 0.0), *(pad_to_shards(o, 0.0)
+                                                                for o in od))
+                    for d, w, *od in parts])
+
+
+@functools.partial(jax.jit, static_argnames=("res", "groups"))
+def _ods_jit(volume, dirs, step, res, groups):
+    """`_od_axis` for each group of `_groups`: a tuple of ``(G_a, ra, rb, rc)``."""
+    flat = padded_flat(volume.density)
+    return tuple(_od_axis(volume, flat, res, axis, dirs[np.asarray(idx)],
+                          jnp.asarray(step, dirs.dtype)) for axis, idx in groups)
+
+
+#: The most bytes a `bounce_operator` keeps its segments' optical depths in (one
+#: float32 per node and direction); a larger grid recomputes them in every sweep.
+#: Kept, they make every sweep after the first about 1.5-2x cheaper (they depend on the
+#: medium, not on the transfer swept).
+OD_CACHE_BYTES = 600_000_000
 
 
 def _groups(volume, res, dirs):
@@ -266,6 +324,35 @@ def _groups(volume, res, dirs):
                  for a in range(3) if np.any(dom == a))
 
 
+def bounce_operator(volume: Volume, resolution, *, directions: int = DEFAULT_DIRECTIONS,
+                    step: float | None = None, rule: str = "fibonacci", dtype=jnp.float32,
+                    cache: bool = True):
+    """The bounce operator ``K`` (module docstring) on the cell-centred grid of
+    ``resolution`` as a function ``t^{(n)} -> t^{(n+1)}`` of ``(gx, gy, gz, C)`` arrays:
+    the sphere rule, its split by dominant axis and the albedo fixed once, so that a
+    solver (`shfit.fields.msolve`) can apply it under a trace. With ``cache`` (and at
+    most `OD_CACHE_BYTES` of them) the segments' optical depths are computed once here
+    and reused by every application."""
+    res = check_resolution(resolution)
+    alpha = scalar_albedo(volume, "bounce")
+    step = default_step(volume, step)
+    dirs, w = sphere_rule(int(directions), rule, dtype)
+    groups = _groups(volume, res, np.asarray(dirs))
+    ods = None
+    if cache and int(directions) * int(np.prod(res)) * 4 <= OD_CACHE_BYTES:
+        ods = _ods_jit(volume, dirs, step, res, groups)
+
+    def apply(transfer):
+        if tuple(transfer.shape[:3]) != res:
+            raise ValueError(f"bounce: the transfer's grid {tuple(transfer.shape[:3])} is"
+                             f" not the operator's {res}")
+        return _bounce_jit(volume, transfer, jnp.asarray(alpha, transfer.dtype),
+                           dirs.astype(transfer.dtype), w.astype(transfer.dtype), step,
+                           res, groups, ods)
+
+    return apply
+
+
 def bounce(volume: Volume, transfer: Float[Array, "gx gy gz C"], *,
            directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
            rule: str = "fibonacci") -> Float[Array, "gx gy gz C"]:
@@ -273,13 +360,8 @@ def bounce(volume: Volume, transfer: Float[Array, "gx gy gz C"], *,
     ``t^{(n)}`` on the same cell-centred grid over the volume's box (any number of
     channels ``C``: SH coefficients, a sun channel)."""
     transfer = jnp.asarray(transfer)
-    res = check_resolution(transfer.shape[:3])
-    alpha = scalar_albedo(volume, "bounce")
-    step = default_step(volume, step)
-    dt = transfer.dtype
-    dirs, w = sphere_rule(int(directions), rule, dt)
-    return _bounce_jit(volume, transfer, jnp.asarray(alpha, dt), dirs, w, step, res,
-                       _groups(volume, res, dirs))
+    return bounce_operator(volume, transfer.shape[:3], directions=directions, step=step,
+                           rule=rule, dtype=transfer.dtype, cache=False)(transfer)
 
 
 def reduced_medium(volume: Volume, phase_g: float) -> Volume:
@@ -309,18 +391,34 @@ class Bounces(NamedTuple):
     diffuse: Array
     forward: Array | None
     per_bounce: list
+    solve: SolveInfo | None = None
 
 
-def bounces_transfer(volume: Volume, resolution, bands: int, bounces: int, *,
+def check_bounces(bounces, who: str = "bounces_transfer"):
+    """``bounces`` as ``N >= 1`` or ``"all"``; a `ValueError` naming ``who`` else."""
+    if bounces == "all":
+        return "all"
+    if isinstance(bounces, bool) or not isinstance(bounces, int | np.integer) \
+            or bounces < 1:
+        raise ValueError(f"{who}(bounces={bounces!r}): expected an integer >= 1 or"
+                         " \"all\"")
+    return int(bounces)
+
+
+def bounces_transfer(volume: Volume, resolution, bands: int, bounces, *,
                      phase_g: float = 0.0, sun_dir=None,
                      directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
-                     rule: str = "fibonacci", first=None) -> Bounces:
-    """The transfer of bounces ``2..N`` for any HG ``phase_g`` (module docstring).
+                     rule: str = "fibonacci", first=None, solver: str = "gmres",
+                     tol: float = 1e-3, max_iter: int = 200, start=None) -> Bounces:
+    """The transfer of bounces ``2..N`` for any HG ``phase_g`` (module docstring), or
+    of every bounce (``bounces = "all"``: ``(I − K*) x = K* t*`` solved to ``tol``,
+    `shfit.fields.msolve`).
 
     Args:
         volume: the medium (scalar albedo).
         resolution: an int or ``(gx, gy, gz)`` (cell-centred nodes over the box).
-        bands: SH bands; bounces: ``N >= 1`` (1 gives zeros: single scattering only).
+        bands: SH bands; bounces: ``N >= 1`` (1 gives zeros: single scattering only)
+            or ``"all"``.
         phase_g: the HG asymmetry in ``(-1, 1)``; ``g > 0`` uses the similarity
             relation (the reduced medium, `reduced_medium`), ``g <= 0`` the medium as it
             is with the isotropic phase for bounces ``2..N``.
@@ -330,13 +428,15 @@ def bounces_transfer(volume: Volume, resolution, bands: int, bounces: int, *,
         directions, step, rule: the sphere rule and substep, as the dense grid's.
         first: the reduced medium's single-scattering transfer ``t*`` at the nodes
             (default `shfit.fields.dense.dense_grid_sweep` with the same rule and step).
+        solver, tol, max_iter: for ``"all"``, `shfit.fields.msolve.solve_converged`'s.
+        start: for ``"all"``, a coarser grid's `Bounces` (its ``diffuse``, trilinear at
+            these nodes, starts the solve), or None.
 
     Returns:
         `Bounces`.
     """
     res = check_resolution(resolution)
-    if isinstance(bounces, bool) or int(bounces) != bounces or bounces < 1:
-        raise ValueError(f"bounces_transfer(bounces={bounces!r}): expected an integer >= 1")
+    bounces = check_bounces(bounces)
     g = check_g(phase_g, "bounces_transfer(phase_g)")
     red = reduced_medium(volume, g)
     kw = dict(directions=directions, step=step, rule=rule)
@@ -356,12 +456,22 @@ def bounces_transfer(volume: Volume, resolution, bands: int, bounces: int, *,
             T = sun_transmittance_grid(red, res, sun_dir, step=step)
             u = jnp.concatenate([u, T.astype(u.dtype)[..., None]], axis=-1)
     forward = None
-    if red is not volume and int(bounces) > 1:
+    if red is not volume and bounces != 1:
         forward = u - seed(volume)
+    K = bounce_operator(red, res, dtype=u.dtype, **kw)
+    if bounces == "all":
+        b = K(u)
+        x0 = None
+        if start is not None:
+            pts = grid_points(volume, res).reshape(-1, 3)
+            x0 = trilinear(start.diffuse, volume.bbox_min, volume.bbox_max,
+                           pts.astype(u.dtype)).reshape(b.shape)
+        x, info = solve_converged(K, b, x0=x0, solver=solver, tol=tol, max_iter=max_iter)
+        return Bounces(x, forward, [b], info)
     total = jnp.zeros_like(u)
     per = []
-    for _ in range(int(bounces) - 1):
-        u = bounce(red, u, **kw)
+    for _ in range(bounces - 1):
+        u = K(u)
         per.append(u)
         total = total + u
     return Bounces(total, forward, per)
@@ -389,8 +499,7 @@ def multiple_scattering(volume: Volume, resolution, bands: int, bounces: int, *,
         list of each ``t^{(n)}`` (for the error each bounce removes).
     """
     res = check_resolution(resolution)
-    if isinstance(bounces, bool) or int(bounces) != bounces or bounces < 1:
-        raise ValueError(f"multiple_scattering(bounces={bounces!r}): expected an integer >= 1")
+    bounces = check_bounces(bounces, "multiple_scattering")
     t = dense_grid_sweep(volume, res, bands, directions=directions, step=step, rule=rule) \
         if first is None else jnp.asarray(first)
     if sun_T is not None:

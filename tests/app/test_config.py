@@ -65,6 +65,15 @@ def test_ablation_config_has_its_sweeps():
     ({"render": {"bounces": 0}}, r"\[render\] bounces: 0 is below the minimum 1"),
     ({"render": {"bounces": 2}, "scene": {"albedo": [0.9, 0.8, 0.9]}},
      r"\[scene\] albedo: bounces > 1 needs one albedo"),
+    ({"render": {"bounces": "some"}},
+     r"\[render\] bounces: expected an integer 1..64 or \"all\", got 'some'"),
+    ({"render": {"bounces": 2.5}}, r"\[render\] bounces: expected an integer or a string"),
+    ({"render": {"ms_tol": 0.0}}, r"\[render\] ms_tol: 0.0 is outside \(0, 0.1\]"),
+    ({"render": {"ms_tol": 0.5}}, r"\[render\] ms_tol: 0.5 is outside \(0, 0.1\]"),
+    ({"render": {"ms_solver": "cg"}}, r"\[render\] ms_solver: 'cg' is not one of"),
+    ({"render": {"ms_max_iter": 0}}, r"\[render\] ms_max_iter: 0 is below the minimum 1"),
+    ({"render": {"ms_resolution": 1}}, r"\[render\] ms_resolution: 1 is below the minimum"),
+    ({"scene": {"albedo": -0.1}}, r"\[scene\] albedo: -0.1 is below the minimum 0.0"),
 ])
 def test_bad_keys_are_named(doc, match):
     with pytest.raises(ConfigError, match=match) as e:

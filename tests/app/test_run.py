@@ -31,7 +31,7 @@ TINY = {
     "sampling": {"strategy": "density", "count": 80},
     "fit": {"model": ["global", "mls", "local"], "degree": 1, "local_degree": 1,
             "mls_degree": 1, "cells": 2, "neighbors": 16},
-    "render": {"step": 1.0, "reference_directions": 16},
+    "render": {"step": 1.0, "reference_directions": 16, "ms_resolution": 4},
     "probes": {"count": 50},
 }
 
@@ -192,3 +192,30 @@ def test_a_run_with_bounces_and_a_sun_adds_light_to_every_method(tmp_path):
     # the bounce grids' stage is measured, and the estimate bounds every stage's peak
     assert "multiple scattering" in saved["stages"]
     assert_estimate_bounds(saved)
+
+
+def test_a_converged_run_records_its_solve_and_an_unconverged_one_warns(tmp_path):
+    """``[render] bounces = "all"`` end to end: metrics.json records each grid's solver,
+    sweeps (``iterations``) and true relative residual (docs/design.md); a solve stopped
+    by ``ms_max_iter`` warns with the residual it reached and keeps its best iterate."""
+    cfg = _cfg(render={"bounces": "all", "methods": ["reference", "dense", "fitted"]},
+               scene={"albedo": 0.95, "phase_g": 0.6}, fit={"model": ["global"]},
+               light={"sun_mode": "direct", "sun_dir": [0.3, -0.5, 0.8],
+                      "sun_strength": 2.0})
+    record = run_experiment(cfg, tmp_path / "out")
+    ms = record["lighting"]["multiple_scattering"]
+    assert record["lighting"]["bounces"] == "all"
+    assert ms["iterations"] >= 1 and 0 < ms["residual"] <= cfg.render.ms_tol
+    for grid in ("reference", "methods"):
+        s = ms["solve"][grid]
+        assert s["solver"] == "gmres" and s["converged"] and s["residual"] <= 1e-3, s
+    assert ms["methods_grid"] == [4, 4, 4] and ms["reference_grid"] == [8, 8, 8]
+    for name in ("reference", "dense", "global"):
+        assert math.isfinite(record["methods"][name]["image"]["flip"]), name
+    from shfit.app.run import stage_multiple_scattering
+    short = _cfg(render={"bounces": "all", "ms_max_iter": 1, "ms_tol": 1e-3},
+                 scene={"albedo": 0.95})
+    with pytest.warns(RuntimeWarning, match=r"ms_max_iter = 1 sweeps with relative"
+                                            r" residual .* > ms_tol = 0.001"):
+        out = stage_multiple_scattering(RunSetup.from_config(short))
+    assert not out.ms.solves["methods"]["converged"]

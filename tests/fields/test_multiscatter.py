@@ -237,3 +237,93 @@ def test_homogeneous_ball_bounces_match_radial_solve():
         phi = math.sqrt(4 * math.pi) * np.asarray(ours[..., 0], np.float64)[inner]
         err = np.abs(phi - theirs).max() / theirs.max()
         assert err <= BALL_TOL, err
+
+
+#: A medium of albedo 1 in a uniform, isotropic light stays in equilibrium with it: the
+#: radiance is the light's everywhere, inside the medium and out, whatever its shape
+#: and density (nothing is absorbed, and a uniform radiance field is a solution of the
+#: transport equation with that boundary condition). With a constant light of
+#: radiance 1 the converged transfer ``t + Σ u`` then has the DC coefficient
+#: ``∫ Y_0 dω = √(4π)`` at every node: an analytic answer that does not come from our
+#: sweep. On the ball below (optical radius 2.1, 16^3 grid, 32 directions) the sweep's
+#: interpolation and the two schemes' transmittances (the dense sweep's optical depth,
+#: the bounce sweep's radiance) leave max |1 - L| 2.6e-2, RMS 1.6e-2 (1.6e-2 inside the
+#: ball); at 32^3 2.3e-2 and 1.1e-2 (experiments/bench_bounces.py measures the order).
+#: The tolerance is the measured maximum plus 25%. Sensitivity: albedo 0.99 is off by
+#: 5.0e-2, 0.97 by 0.11, and N = 8 bounces by 0.12 (N = 32 equals "all" to 1e-5).
+EQUILIBRIUM_TOL = 3.2e-2
+
+
+def _ball(n, R, sigma, albedo):
+    x = np.asarray(grid_points(Volume(np.zeros((n, n, n), np.float32), (-1.0,) * 3,
+                                      (1.0,) * 3), n), np.float64)
+    r = np.linalg.norm(x, axis=-1)
+    return Volume((r <= R).astype(np.float32), (-1.0,) * 3, (1.0,) * 3, sigma, albedo), r
+
+
+def test_albedo_one_stays_in_equilibrium_with_a_uniform_light():
+    n = 16
+    vol, _ = _ball(n, 0.7, 3.0, 1.0)
+    t = ms.dense_grid_sweep(vol, n, 1, directions=32)
+    b = ms.bounces_transfer(vol, n, 1, "all", directions=32, first=t, tol=1e-5)
+    assert b.solve.converged and b.solve.residual <= 1e-5
+    L = np.asarray(t[..., 0] + b.diffuse[..., 0], np.float64) / math.sqrt(4 * math.pi)
+    assert np.abs(L - 1).max() <= EQUILIBRIUM_TOL, np.abs(L - 1).max()
+
+
+#: Krylov and Neumann sums of the same operator agree to their tolerance: both solve
+#: ``(I − K) x = b`` to the relative residual ``tol``, so each is within ``tol / (1 − ρ)``
+#: of the solution (``ρ`` the spectral radius; at albedo 0.99 on this blob the bounces
+#: shrink by 0.7 or less, so ``1/(1 − ρ) <= 3.4``); relative to the largest value, on the
+#: channel-normalised residual, 1e-3 x 3.4 x 2 (the two solves) plus float32 round-off.
+KRYLOV_NEUMANN_TOL = 7e-3
+
+
+def test_krylov_and_neumann_sums_agree():
+    vol = gaussian_blob(16, sigma_scale=8.0, albedo=0.99).volume
+    sun = (0.3, -0.5, 0.6)
+    out = {s: ms.bounces_transfer(vol, 16, 1, "all", directions=32, sun_dir=sun, solver=s)
+           for s in ("gmres", "neumann", "extrapolated")}
+    ref = np.asarray(out["neumann"].diffuse)
+    for s, b in out.items():
+        assert b.solve.converged and b.solve.residual <= 1e-3, (s, b.solve)
+        got = np.asarray(b.diffuse)
+        for c in range(ref.shape[-1]):  # each SH channel and the sun's
+            err = np.abs(got[..., c] - ref[..., c]).max() / np.abs(ref[..., c]).max()
+            assert err <= KRYLOV_NEUMANN_TOL, (s, c, err)
+    # Krylov needs fewer sweeps than the plain sum
+    assert out["gmres"].solve.sweeps < out["neumann"].solve.sweeps
+    # "all" is the limit of N bounces: 24 leave ρ^23 / (1 − ρ) <= 1e-3 of it
+    n24 = ms.bounces_transfer(vol, 16, 1, 24, directions=32, sun_dir=sun)
+    err = np.abs(np.asarray(n24.diffuse) - ref).max() / np.abs(ref).max()
+    assert err <= KRYLOV_NEUMANN_TOL, err
+
+
+def test_relighting_a_converged_transfer_equals_resolving_under_the_light():
+    """The converged transfer is linear in the light: ``Σ_k l_k x_k`` (the transfer
+    solved once, relit) equals the solve of ``(I − K) y = K (Σ_k l_k t_k)`` (one channel,
+    the light's own), to the solves' tolerance (Krylov iterates are not linear in the
+    right-hand side, so the two agree to ``tol / (1 − ρ)``, not to round-off)."""
+    vol = gaussian_blob(16, sigma_scale=8.0, albedo=0.99).volume
+    t = ms.dense_grid_sweep(vol, 16, 2, directions=32)
+    b = ms.bounces_transfer(vol, 16, 2, "all", directions=32, first=t, tol=1e-4)
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        light = jnp.asarray(rng.normal(size=4), jnp.float32).at[0].set(3.0)
+        relit = np.asarray(b.diffuse @ light)
+        direct = ms.bounces_transfer(vol, 16, 1, "all", directions=32,
+                                     first=(t @ light)[..., None], tol=1e-4)
+        err = np.abs(relit - np.asarray(direct.diffuse[..., 0])).max() / np.abs(relit).max()
+        assert err <= 2 * 1e-4 * 3.4 + 1e-5, err
+
+
+def test_an_unconverged_solve_keeps_its_best_iterate():
+    vol = gaussian_blob(16, sigma_scale=8.0, albedo=0.99).volume
+    b = ms.bounces_transfer(vol, 16, 1, "all", directions=32, tol=1e-6, max_iter=3,
+                            solver="gmres")
+    info = b.solve
+    assert not info.converged and info.sweeps <= 3
+    assert info.residual == pytest.approx(min(info.history), rel=1e-6)
+    assert 1e-6 < info.residual < 1.0
+    with pytest.raises(ValueError, match="bounces='some'"):
+        ms.bounces_transfer(vol, 16, 1, "some", directions=32)

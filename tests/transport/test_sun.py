@@ -262,7 +262,10 @@ def test_sun_paths_agree(name):
 
 @pytest.mark.parametrize("setting, key", [("scene.phase_g=1.0", "[scene] phase_g"),
                                           ("light.sun_mode=\"direct\"", "[light] sun_strength"),
-                                          ("render.bounces=0", "[render] bounces")])
+                                          ("render.bounces=0", "[render] bounces"),
+                                          ("render.bounces=some", "[render] bounces"),
+                                          ("render.ms_tol=0.2", "[render] ms_tol"),
+                                          ("scene.albedo=1.2", "[scene] albedo")])
 def test_cli_rejects_bad_lighting_with_one_line(setting, key, tmp_path, capsys):
     from shfit.app.cli import main
 

@@ -11,6 +11,7 @@ and in docs/design.md (physics, bounces).
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +19,7 @@ import numpy as np
 
 from shfit._internal.timing import timed
 from shfit.app.models import MODELS, fit_model
-from shfit.app.run.setup import ExperimentError, RunSetup, dense_resolution
+from shfit.app.run.setup import RunSetup, ms_reference_resolution, ms_resolution
 from shfit.core.volume import trilinear
 from shfit.fields import tucker as tk
 from shfit.fields.base import DenseGrid
@@ -130,6 +131,8 @@ class MultipleScattering:
     phase_g: float = 0.0
     reference_forward: jax.Array | None = None
     methods_forward: jax.Array | None = None
+    #: for ``bounces = "all"``: each grid's `shfit.fields.msolve.SolveInfo` as a dict
+    solves: dict | None = None
 
     @property
     def folded(self) -> jax.Array | None:
@@ -165,31 +168,48 @@ class MultipleScattering:
         return self._at(self.separate, points, self._K)
 
 
-def stage_multiple_scattering(setup: RunSetup) -> RunSetup:
-    """The two multiple-scattering grids of a run with ``[render] bounces > 1`` (timed),
-    on the setup; the setup itself with ``bounces = 1``."""
+def _warn_unconverged(which: str, res, info, cfg) -> None:
+    if info is not None and not info.converged:
+        warnings.warn(f"[render] bounces = \"all\": the {which} multiple-scattering grid"
+                      f" ({'x'.join(map(str, res))}) stopped at [render] ms_max_iter ="
+                      f" {cfg.render.ms_max_iter} sweeps with relative residual"
+                      f" {info.residual:.3g} > ms_tol = {cfg.render.ms_tol:g}; its best"
+                      " iterate is kept", RuntimeWarning, stacklevel=3)
 
-    N = setup.cfg.render.bounces
-    if N <= 1:
+
+def stage_multiple_scattering(setup: RunSetup) -> RunSetup:
+    """The two multiple-scattering grids of a run with ``[render] bounces`` > 1 or
+    ``"all"`` (timed), on the setup; the setup itself with ``bounces = 1``. The methods'
+    grid is at ``[render] ms_resolution``, the reference's twice as fine
+    (`shfit.app.run.setup.ms_reference_resolution`)."""
+
+    cfg = setup.cfg
+    if not cfg.render.scatters:
         return setup
-    vol, cfg = setup.volume, setup.cfg
+    vol, rc = setup.volume, cfg.render
     kw = setup.transfer_kw
     sun_dir = None if setup.sun is None else setup.sun.direction
 
-    def grid(res):
-        return bounces_transfer(vol, res, setup.bands, N, phase_g=setup.phase_g,
-                                sun_dir=sun_dir, **kw)
+    def grid(res, start=None):
+        return bounces_transfer(vol, res, setup.bands, rc.bounces, phase_g=setup.phase_g,
+                                sun_dir=sun_dir, solver=rc.ms_solver, tol=rc.ms_tol,
+                                max_iter=rc.ms_max_iter, start=start, **kw)
 
-    res = dense_resolution(cfg, vol)
-    # the reference's grid: twice the methods' along each axis, at most the volume's
-    ref_res = tuple(min(int(v), 2 * r) for v, r in zip(vol.shape, res, strict=True))
-    ref, ref_s, _ = timed(lambda: grid(ref_res), repeat=False)
+    res, ref_res = ms_resolution(cfg, vol), ms_reference_resolution(cfg, vol)
+    # the methods' grid first: for "all" its solution starts the reference's solve
     meth, meth_s, _ = timed(lambda: grid(res), repeat=False)
+    _warn_unconverged("methods'", res, meth.solve, cfg)
+    ref, ref_s, _ = timed(lambda: grid(ref_res, meth if meth.solve else None),
+                          repeat=False)
+    _warn_unconverged("reference's", ref_res, ref.solve, cfg)
     ms = MultipleScattering(ref.diffuse, meth.diffuse, ref_s, meth_s,
                             [float(jnp.mean(p[..., 0])) for p in ref.per_bounce],
                             setup.bands ** 2, (vol.bbox_min, vol.bbox_max),
                             phase_g=float(setup.phase_g), reference_forward=ref.forward,
-                            methods_forward=meth.forward)
+                            methods_forward=meth.forward,
+                            solves=None if ref.solve is None else dict(
+                                reference=ref.solve.as_dict(),
+                                methods=meth.solve.as_dict()))
     return dataclasses.replace(setup, ms=ms)
 
 
@@ -216,7 +236,8 @@ def _plus_ms(setup: RunSetup, img, which: str):
 
 def _with_ms_grid(setup: RunSetup, field, sun_T):
     """The dense grid (and its sun grid) with the methods' `MultipleScattering.folded`
-    bounces added."""
+    bounces added (trilinear at the dense grid's nodes where ``[render] ms_resolution``
+    differs from ``[dense] resolution``)."""
     if setup.ms is None:
         return field, sun_T, {}
 
@@ -225,12 +246,18 @@ def _with_ms_grid(setup: RunSetup, field, sun_T):
     if g is None:
         return field, sun_T, info
     K = setup.bands ** 2
-    if tuple(g.shape[:3]) != tuple(field.values.shape[:3]):
-        raise ExperimentError("the multiple-scattering grid and the dense grid differ in"
-                              " resolution")
-    field = DenseGrid(field.values + g[..., :K], field.bbox_min, field.bbox_max)
+    shape = tuple(field.values.shape[:3])
+    if tuple(g.shape[:3]) != shape:
+        pts = grid_points(setup.volume, shape).reshape(-1, 3)
+        g = jnp.concatenate([setup.ms.methods_sky_at(pts)]
+                            + ([setup.ms.methods_sun_at(pts)[:, None]]
+                               if sun_T is not None else []), axis=-1)
+        g = g.reshape(shape + (-1,))
+    field = DenseGrid(field.values + g[..., :K].astype(field.values.dtype),
+                      field.bbox_min, field.bbox_max)
     if sun_T is not None:
-        sun_T = SunGrid(sun_T.values + g[..., K], sun_T.bbox_min, sun_T.bbox_max)
+        sun_T = SunGrid(sun_T.values + g[..., K].astype(sun_T.values.dtype),
+                        sun_T.bbox_min, sun_T.bbox_max)
     return field, sun_T, info
 
 

@@ -60,7 +60,7 @@ def _methods(cfg: Config) -> tuple[list[str], list[str]]:
 
 def _stage_names(cfg: Config, methods, fitted, viewer: bool) -> list[str]:
     """The progress bar's stages, in the order `run_experiment` runs them."""
-    return (["scene", "probes"] + (["multiple scattering"] if cfg.render.bounces > 1 else [])
+    return (["scene", "probes"] + (["multiple scattering"] if cfg.render.scatters else [])
             + methods + (["samples"] if fitted else []) + [f"fit {m}" for m in fitted]
             + ["write"]
             + (["viewer"] if viewer else []))
@@ -140,7 +140,7 @@ def _run_stages(cfg: Config, out: Path, toml_text: str, stages: Stages, cache: C
     (out / "images").mkdir(exist_ok=True)
     with stages.stage("probes"):
         setup = setup.with_probes(cache)
-    if cfg.render.bounces > 1:
+    if cfg.render.scatters:
         with stages.stage("multiple scattering"):
             setup = stage_multiple_scattering(setup)
     for name in methods:

@@ -84,9 +84,12 @@ def _reference_kind(setup: RunSetup) -> str:
         s += ", plus the direct sun with the exact shadow march"
     if setup.ms is not None:
         r = "x".join(str(v) for v in setup.ms.reference.shape[:3])
-        s += (f"; bounces 2..{setup.cfg.render.bounces} from the dense multiple-scattering"
-              f" grid at {r} (twice the methods' grid, at most the volume's voxels;"
-              " shfit.fields.multiscatter), independent of the methods' grid")
+        N = setup.cfg.render.bounces
+        s += ("; every bounce (converged: (I - K) u = K t solved to the relative residual"
+              f" {setup.cfg.render.ms_tol:g} by {setup.cfg.render.ms_solver})"
+              if N == "all" else f"; bounces 2..{N}")
+        s += (f" from the dense multiple-scattering grid at {r} (twice the methods' grid,"
+              " at most the volume's voxels; shfit.fields.multiscatter)")
         if setup.phase_g > 0:
             s += (f", by the similarity relation (bounces 2..N in the reduced medium"
                   f" sigma_t - g sigma_s, (1 - g) sigma_s with g = {setup.phase_g} and the"
@@ -94,6 +97,16 @@ def _reference_kind(setup: RunSetup) -> str:
         elif setup.phase_g < 0:
             s += ", bounces 2..N with the isotropic phase (g < 0: no similarity scaling)"
     return s
+
+
+def _solve_record(solves: dict | None) -> dict:
+    """For ``bounces = "all"``: each grid's solve (`shfit.fields.msolve.SolveInfo`), and
+    the reference's ``iterations`` and ``residual`` at the top (docs/design.md,
+    metrics.json)."""
+    if not solves:
+        return {}
+    ref = solves["reference"]
+    return dict(iterations=ref["iterations"], residual=ref["residual"], solve=solves)
 
 
 def _ms_approximation(g: float) -> str:
@@ -138,7 +151,8 @@ def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
                           methods_grid=list(setup.ms.methods.shape[:3]),
                           reference_s=setup.ms.reference_s, methods_s=setup.ms.methods_s,
                           mean_sky_dc_per_bounce=setup.ms.bounce_means,
-                          approximation=_ms_approximation(setup.phase_g)),
+                          approximation=_ms_approximation(setup.phase_g),
+                          **_solve_record(setup.ms.solves)),
                       sun=None if setup.sun is None else dict(
                           direction=np.asarray(setup.sun.direction).tolist(),
                           irradiance=np.asarray(setup.sun.irradiance).tolist())),

@@ -34,7 +34,8 @@ if TYPE_CHECKING:
     from shfit.app.run.bounces import MultipleScattering
 
 __all__ = ["ExperimentError", "RunSetup", "build_scene", "build_light", "build_sun",
-           "build_camera", "dense_resolution"]
+           "build_camera", "dense_resolution", "grid_resolution", "ms_resolution",
+           "ms_reference_resolution"]
 
 
 class ExperimentError(ValueError):
@@ -242,11 +243,30 @@ class RunSetup:
                                    **self.lit_kw, **self.render_kw)
 
 
-def dense_resolution(cfg: Config, volume) -> tuple[int, int, int]:
-    """The ``[dense] resolution`` for ``volume``: ``[gx, gy, gz]`` as given, or one int
+def grid_resolution(res, volume) -> tuple[int, int, int]:
+    """A grid resolution key's nodes for ``volume``: ``[gx, gy, gz]`` as given, or one int
     along the longest axis scaled to the volume's shape (at least 2 nodes per axis)."""
-    res = cfg.dense.resolution
     if isinstance(res, tuple):
         return res
     shape = np.asarray(volume.shape, float)
     return tuple(max(2, int(round(s * res / shape.max()))) for s in shape)
+
+
+def dense_resolution(cfg: Config, volume) -> tuple[int, int, int]:
+    """The ``[dense] resolution`` for ``volume`` (`grid_resolution`)."""
+    return grid_resolution(cfg.dense.resolution, volume)
+
+
+def ms_resolution(cfg: Config, volume) -> tuple[int, int, int]:
+    """The methods' multiple-scattering grid, ``[render] ms_resolution``, for ``volume``
+    (`grid_resolution`, at most the volume's own voxels); the reference's is
+    `ms_reference_resolution`."""
+    return tuple(min(int(v), r) for v, r in zip(
+        volume.shape, grid_resolution(cfg.render.ms_resolution, volume), strict=True))
+
+
+def ms_reference_resolution(cfg: Config, volume) -> tuple[int, int, int]:
+    """The reference's multiple-scattering grid: twice the methods' along each axis, at
+    most the volume's own voxels."""
+    return tuple(min(int(v), 2 * r)
+                 for v, r in zip(volume.shape, ms_resolution(cfg, volume), strict=True))
