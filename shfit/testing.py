@@ -110,8 +110,25 @@ NEGATIVE_G_ALLOWANCE = (0.033, 0.085)
 MS_SCENES = ("gaussian_blob", "sphere_cloud", "wdas_cloud")
 
 
-def bounce_allowance(g: float, bounces: int) -> tuple[float, float]:
-    """The ``(per pixel, global)`` allowance of the bounces at HG ``g`` and ``bounces``."""
+#: Converged bounces (``bounces = "all"``, GMRES to the residual 1e-3) against
+#: ``volpath`` with ``max_depth = -1`` (unbounded, Russian roulette), measured the same
+#: way (experiments/results/mitsuba_converged_a0.99.json, 16 seeds x 256 spp). Isotropic:
+#: global -3.8% (blob), -9.5% (sphere_cloud), -6.1% (wdas_cloud), per pixel at most 0.005:
+#: more than N = 8's (-2.2%, -4.1%, -3.0%) because the 16^3 grid's sweep loses a little
+#: light at every bounce (1.7% at albedo 1 under a uniform light,
+#: tests/fields/test_multiscatter.py) and the converged sum compounds it over every
+#: order. g = 0.6 by the similarity relation: global -17.0%, -25.8%, -21.9%, per pixel
+#: 0.041, 0.104, 0.086 (the reduced medium's converged transport under-counts what HG's
+#: forward peak carries deep into these small, optically thin-ish clouds). Sensitivity:
+#: leaving the bounces out is -104% to -126% of our bounce light.
+CONVERGED_ALLOWANCE = {0.0: (0.007, 0.119), 0.6: (0.13, 0.323)}
+
+
+def bounce_allowance(g: float, bounces) -> tuple[float, float]:
+    """The ``(per pixel, global)`` allowance of the bounces at HG ``g`` and ``bounces``
+    (an int, or ``"all"`` at g = 0 or 0.6)."""
+    if bounces == "all":
+        return CONVERGED_ALLOWANCE[0.0 if g == 0 else 0.6]
     return (SIMILARITY_ALLOWANCE[bounces] if g > 0 else
             NEGATIVE_G_ALLOWANCE if g < 0 else BOUNCE_GRID_ALLOWANCE)
 

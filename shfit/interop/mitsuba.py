@@ -284,7 +284,8 @@ def to_mitsuba_dict(volume: Volume, env: Environment, camera: Camera, *, spp: in
         env: the environment light (and background).
         camera: the view (``height x width`` pixels; must sit outside the box).
         spp: samples per pixel of the sampler (``mi.render(spp=...)`` overrides it).
-        max_depth: ``volpath``'s path depth; 2 is single scattering (module docstring).
+        max_depth: ``volpath``'s path depth; 2 is single scattering (module docstring),
+            -1 unbounded (every bounce; ``volpath``'s Russian roulette from depth 5).
         variant_hint: the Mitsuba variant to build for (switched to here; default: the
             current one, or `DEFAULT_VARIANT` when none is set). Mitsuba objects in the
             dictionary belong to that variant.
@@ -306,8 +307,9 @@ def to_mitsuba_dict(volume: Volume, env: Environment, camera: Camera, *, spp: in
         raise ValueError(f"sun={type(sun).__name__}: expected a shfit.transport.sun.Sun or None")
     if not (isinstance(spp, int | np.integer) and spp >= 1):
         raise ValueError(f"spp={spp!r}: expected an integer >= 1")
-    if not (isinstance(max_depth, int | np.integer) and max_depth >= 1):
-        raise ValueError(f"max_depth={max_depth!r}: expected an integer >= 1")
+    if not (isinstance(max_depth, int | np.integer) and (max_depth >= 1 or max_depth == -1)):
+        raise ValueError(f"max_depth={max_depth!r}: expected an integer >= 1, or -1"
+                         " (unbounded: every bounce, Russian roulette)")
     mi = set_variant(variant_hint)
     half = _half_texel_columns(mi.variant())
     bitmap = envmap_bitmap(env, half_texel=half)

@@ -212,6 +212,7 @@ def test_a_converged_run_records_its_solve_and_an_unconverged_one_warns(tmp_path
     assert ms["methods_grid"] == [4, 4, 4] and ms["reference_grid"] == [8, 8, 8]
     for name in ("reference", "dense", "global"):
         assert math.isfinite(record["methods"][name]["image"]["flip"]), name
+    assert_estimate_bounds(json.loads((tmp_path / "out" / "metrics.json").read_text()))
     from shfit.app.run import stage_multiple_scattering
     short = _cfg(render={"bounces": "all", "ms_max_iter": 1, "ms_tol": 1e-3},
                  scene={"albedo": 0.95})

@@ -421,7 +421,8 @@ def _ms_agree(scene, g, bounces, tmp_path):
     env, sun = agreement_sky(sun=False), Sun(SUN_DIR, SUN_IRRADIANCE)
     allowance = bounce_allowance(g, bounces)
     return _agree(f"ms_{scene}_{g}_{bounces}", vol, env, agreement_camera(MS_SMALL), tmp_path,
-                  extra=bounces_extra(vol, env, sun, bounces, g), max_depth=bounces + 1,
+                  extra=bounces_extra(vol, env, sun, bounces, g),
+                  max_depth=-1 if bounces == "all" else bounces + 1,
                   allowance=allowance, phase_g=g, sun=sun)
 
 
@@ -437,12 +438,14 @@ def test_multiple_scattering_hg_agreement(g, bounces, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scene", ["sphere_cloud", "wdas_cloud"])
-@pytest.mark.parametrize(("g", "bounces"), [(0.0, 2), (0.0, 8), (0.6, 8)])
+@pytest.mark.parametrize(("g", "bounces"), [(0.0, 2), (0.0, "all"), (0.6, 8), (0.6, "all")])
 def test_multiple_scattering_cloud_agreement(scene, g, bounces, tmp_path):
-    """Two and eight bounces (``max_depth = N + 1``) at albedo 0.99 on the procedural
-    cloud and the Disney cloud downsampled to 16^3 (skipped without ``../shared/data``),
-    isotropic (with `BOUNCE_GRID_ALLOWANCE`) and, at N = 8, HG g = 0.6 (with
-    `SIMILARITY_ALLOWANCE`), the sky and a direct sun.
+    """Two bounces (``max_depth = 3``), eight at g = 0.6 and every bounce (``"all"``
+    against the unbounded ``max_depth = -1``) at albedo 0.99 on the procedural cloud and
+    the Disney cloud downsampled to 16^3 (skipped without ``../shared/data``), isotropic
+    (with `BOUNCE_GRID_ALLOWANCE`, `CONVERGED_ALLOWANCE`) and HG g = 0.6 (with
+    `SIMILARITY_ALLOWANCE`, `CONVERGED_ALLOWANCE`), the sky and a direct sun. (N = 8 at
+    g = 0 is the blob's, `test_multiple_scattering_agreement`.)
 
     Not tested, because they do not agree: N = 2 at g = 0.6 on these clouds. The
     similarity relation's bounce light is +53% (procedural) and +51% (Disney) off
