@@ -395,10 +395,66 @@ def block_devices(_name) -> list[str]:
             *table(head, rows, "ll" + "r" * 6), "", source_line("bench_devices", d)]
 
 
+#: The converged-bounce comparison's results against Mitsuba, one per albedo.
+CONVERGED_MITSUBA = ("mitsuba_converged_a0.9", "mitsuba_converged_a0.99",
+                     "mitsuba_converged_a0.999")
+
+
+def block_converged(_name) -> list[str]:
+    """bench_converged: the solvers' sweeps to each residual per cloud, and
+    mitsuba_converged_*: the converged image against Mitsuba's unbounded volpath, with
+    issue 23's targets (mean |diff| / mean <= 2% and FLIP <= 0.02 at g = 0 and 0.6)."""
+    _path, d = P.result("bench_converged")
+    if d is None:
+        return missing("bench_converged")
+    rows = []
+    for c in d.get("solvers", []):
+        by = {(r["solver"], r["tol"]): r for r in c["rows"]}
+        for tol in d.get("tols", []):
+            def sw(solver, by=by, tol=tol):
+                r = by.get((solver, tol))
+                return "-" if r is None else (f"{r['sweeps']}" if r["converged"]
+                                              else f"> {r['sweeps']}")
+            ratio = c.get("neumann_over_gmres", {}).get(f"{tol:g}")
+            rows.append([c["scene"], f"{c['phase_g']:g}", "x".join(map(str, c["grid"])),
+                         f"{tol:g}", sw("gmres"), sw("bicgstab"), sw("extrapolated"),
+                         sw("neumann"), "-" if ratio is None else f"{ratio:.1f}x",
+                         fnum(c["sweep_s"], ".2f")])
+    head = ["cloud", "g", "grid", "residual", "GMRES", "BiCGStab", "extrapolated",
+            "Neumann", "Neumann / GMRES", "one sweep s"]
+    out = [f"Sweeps to each relative residual after the first bounce (albedo {d.get('albedo')},"
+           " sky and direct sun, the methods' grid; issue 23's target: Neumann / GMRES >= 5"
+           " at albedo 0.99):", "", *table(head, rows, "llll" + "r" * 6), "",
+           source_line("bench_converged", d)]
+    mrows, src = [], []
+    for name in CONVERGED_MITSUBA:
+        _p, m = P.result(name)
+        if m is None:
+            continue
+        src.append(source_line(name, m))
+        for r in m.get("rows", []):
+            ok = (r["mean_abs_rel"] <= 0.02 and r["flip"] <= 0.02) \
+                if r["g"] in (0.0, 0.6) and abs(r["albedo"] - 0.99) < 1e-6 else None
+            mrows.append([r["scene"], f"{r['g']:g}", f"{r['albedo']:.3g}",
+                          f"{r['global']:+.3f}", f"{r['mean_abs_rel']:.4f}",
+                          f"{r['noise_mean_abs_rel']:.4f}", f"{r['flip']:.4f}",
+                          f"{r['noise_flip_halves']:.4f}", reached(ok)])
+    if mrows:
+        head = ["scene (16^3)", "g", "albedo", "bounce light, ours - Mitsuba",
+                "mean abs diff / mean", "Mitsuba noise", "FLIP", "FLIP of Mitsuba's halves",
+                "target"]
+        out += ["", "Converged (`bounces = \"all\"`) against Mitsuba's `volpath` with"
+                " `max_depth = -1` (16 seeds x 256 spp, 16x16 pixels; the bounce light's"
+                " summed difference as a fraction of ours):", "",
+                *table(head, mrows, "lll" + "r" * 6), "", *src]
+    return out
+
+
 #: The results the blocks read (the provenance table lists them in this order).
 SOURCES = ("bench_paper", "bench_vs_mitsuba", "bench_render", "bench_speed_error",
            "bench_speed_error_wdas", "bench_speed_error_smoke", "bench_bounces",
-           "bench_scale", "bench_devices", "default_metrics")
+           "bench_scale", "bench_devices", "bench_converged", *CONVERGED_MITSUBA,
+           "default_metrics")
 
 #: Block name -> (generator, the results it reads).
 BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
@@ -415,5 +471,6 @@ BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
     "bounces": (block_bounces, ("bench_bounces",)),
     "scale": (block_scale, ("bench_scale",)),
     "devices": (block_devices, ("bench_devices",)),
+    "converged": (block_converged, ("bench_converged", *CONVERGED_MITSUBA)),
     "provenance": (block_provenance, SOURCES),
 }

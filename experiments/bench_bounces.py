@@ -18,8 +18,8 @@ pixels square (64; 32 with ``--quick``) for every time and every error.
 
 Per cloud and g (docs/design.md, physics: bounces):
 
-1. **Precompute.** The methods' multiple-scattering grid at the config's ``[dense]``
-   resolution ``R`` (what ``shfit run`` gives the dense grid and the fitted models): its
+1. **Precompute.** The methods' multiple-scattering grid at the config's ``[render]
+   ms_resolution`` ``R`` (what ``shfit run`` gives the dense grid and the fitted models): its
    seed (the dense SH sweep and the sun's transmittance sweep, `_common.timed`; for
    g > 0 also those of the similarity relation's reduced medium,
    `shfit.fields.multiscatter.reduced_medium`, whose isotropic bounces the chain iterates, and
@@ -69,8 +69,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from shfit.app.config import load_config
-from shfit.app.run import RunSetup, dense_resolution, fit_model
+from shfit.app.run import RunSetup, fit_model
 from shfit.app.run import timed as first_call
+from shfit.app.run.setup import ms_resolution
 from shfit.fields import multiscatter as msc
 from shfit.fields.base import DenseGrid
 from shfit.fields.dense import dense_grid_sweep
@@ -242,7 +243,7 @@ def make_cloud(name: str, g: float, args) -> Cloud:
     red = _bounce_medium(vol, g)
     M = args.converged
     Ns = [n for n in args.bounces if n <= M]
-    res = dense_resolution(cfg, vol)
+    res = ms_resolution(cfg, vol)  # what shfit run's methods carry
     ref_res = tuple(min(int(v), 2 * r) for v, r in zip(vol.shape, res, strict=True))
     C.log(f"{name}, g = {g:g}: volume {vol.shape}, grid {res}, reference grid {ref_res},"
           f" {args.size}^2, M = {M}")

@@ -65,8 +65,20 @@ where the medium is and the skin's ``∫ σ_s e^{-τ} ds`` is exact. The interpo
 diffuses ``I`` across the direction by ``O(h)`` over the sweep, as the dense transfer
 does.
 
+**Every bounce** (``bounces = "all"``, `bounces_transfer`): ``Σ_{m>=1} K^m t`` is the
+solution of ``(I − K) x = K t``, solved matrix-free by `shfit.fields.msolve` with one
+application of `bounce_operator` (one sweep) per iteration. The operator keeps each
+direction's segment optical depths (they depend on the medium, not on the transfer)
+when they fit `OD_CACHE_BYTES`. The sweep's accuracy on a known answer (albedo 1 under
+a uniform light: the radiance is the light's everywhere) is measured by
+experiments/bench_converged.py: it loses a little light at every bounce, below first
+order in the grid spacing (interpolating the radiance bilinearly in the next slice
+diffuses it across the direction; a second-order scheme would need a higher-order,
+monotone interpolation in each slice, about four times the taps), and the converged
+sum compounds that loss over every order.
+
 Scalar albedo only (an RGB albedo would make every bounce's transfer a ``(K, 3)``
-matrix per node).
+matrix per node, through every field and renderer that carries it).
 
 **Cost and accuracy** (committed results, cited here rather than copied). With ``g > 0``
 a run pays two dense sweeps (``t`` and ``t*``) before the bounces and one more render

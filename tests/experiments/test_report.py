@@ -361,3 +361,33 @@ def test_scale_from_json(report, tmp_path):
     assert "| scene | 0.50 (with compiles) | 0.03 | 0.03 |" in text
     assert "largest stage peak per size: 64 1.5 GB, 128 1.5 GB" in text
     assert "Points measured at `aaaaaaaaa`" in text
+
+
+def test_converged_from_json(report, tmp_path):
+    """The converged block: sweeps per solver and residual with the Neumann / GMRES
+    ratio, a solve that did not reach its residual marked, and the Mitsuba rows with the
+    target verdict only where the issue sets one (g = 0, 0.6 at albedo 0.99)."""
+    def row(solver, tol, sweeps, converged=True):
+        return dict(solver=solver, tol=tol, sweeps=sweeps, converged=converged,
+                    residual=tol / 2, seconds=1.0)
+
+    _write(report, "bench_converged", dict(
+        machine=_machine(), albedo=0.99, tols=[0.01, 0.001], solvers=[dict(
+            scene="default", phase_g=0.6, grid=[32, 32, 32], sweep_s=1.5,
+            neumann_over_gmres={"0.01": 3.0, "0.001": 2.75},
+            rows=[row("gmres", 0.01, 5), row("gmres", 0.001, 8),
+                  row("neumann", 0.01, 15), row("neumann", 0.001, 22),
+                  row("bicgstab", 0.001, 400, converged=False)])]))
+    m = dict(scene="sphere_cloud", albedo=0.99, g=0.0, **{"global": -0.09},
+             mean_abs_rel=0.0386, noise_mean_abs_rel=0.009, flip=0.029,
+             noise_flip_halves=0.009)
+    _write(report, "mitsuba_converged_a0.99", dict(machine=_machine(), rows=[
+        m, dict(m, g=0.85), dict(m, mean_abs_rel=0.01, flip=0.01)]))
+    f = _markdown(tmp_path, "converged")
+    assert report.main(["--files", str(f)]) == 0
+    text = f.read_text()
+    assert "| default | 0.6 | 32x32x32 | 0.001 | 8 | > 400 | - | 22 | 2.8x | 1.50 |" in text
+    assert "| default | 0.6 | 32x32x32 | 0.01 | 5 | - | - | 15 | 3.0x | 1.50 |" in text
+    assert "| sphere_cloud | 0 | 0.99 | -0.090 | 0.0386 | 0.0090 | 0.0290 | 0.0090 | no |" in text
+    assert "| sphere_cloud | 0.85 | 0.99 | -0.090 | 0.0386 | 0.0090 | 0.0290 | 0.0090 | - |" in text
+    assert "| sphere_cloud | 0 | 0.99 | -0.090 | 0.0100 | 0.0090 | 0.0100 | 0.0090 | yes |" in text
