@@ -4,8 +4,9 @@ costs a whole run beside ``bounces = 3``.
 
 Run:  python -m experiments.bench_converged [--quick] [--scenes default,wdas] [--g 0,0.6]
                                             [--order 16,32,64] [--runs]
-Out:  experiments/results/bench_converged.json and .md (``--quick``: the ``_quick``
-      files, git-ignored), the Markdown printed.
+Out:  experiments/results/bench_converged.json, .md and .png (residual per sweep;
+      ``--quick``: the ``_quick`` files, git-ignored), the Markdown printed;
+      ``--plot-only`` redraws the .md and .png from the JSON.
 
 1. **Solvers** (per cloud and HG ``g``: ``configs/default.toml``, the 64^3 sphere cloud,
    and ``configs/wdas_cloud.toml``, the Disney cloud, skipped without ``../shared/data``;
@@ -261,6 +262,37 @@ def markdown(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def plot(r: dict, path: Path) -> Path:
+    """Relative residual against sweeps for each solver, one panel per cloud and g (the
+    1e-3 solves' histories)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = r["solvers"]
+    fig, axes = plt.subplots(1, len(cases), figsize=(3.6 * len(cases), 3.2), squeeze=False)
+    for ax, c in zip(axes[0], cases, strict=True):
+        for row in c["rows"]:
+            if row.get("from_history") or row["tol"] != min(TOLS) or not row.get("history"):
+                continue
+            h = row["history"]
+            if len(h) == 1:  # BiCGStab (lineax) reports its residual at the end only
+                ax.semilogy([row["sweeps"]], h, marker="x", ls="none",
+                            label=f"{row['solver']} (end)")
+            else:
+                ax.semilogy(range(1, len(h) + 1), h, marker=".", label=row["solver"])
+        for t in TOLS:
+            ax.axhline(t, color="0.7", lw=0.8, ls="--")
+        ax.set_title(f"{c['scene']}, g = {c['phase_g']:g}", fontsize=9)
+        ax.set_xlabel("sweeps after the first bounce")
+    axes[0][0].set_ylabel("relative residual")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"Converged bounces at albedo {r['albedo']}: residual per sweep", fontsize=10)
+    fig.tight_layout()
+    return C.save_figure(fig, path, dpi=110)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -270,7 +302,15 @@ def main(argv=None) -> int:
     ap.add_argument("--order", default="16,32,64", help="grid sizes ('' to skip)")
     ap.add_argument("--order-directions", default="32,128")
     ap.add_argument("--runs", action="store_true", help="time the default run, 3 vs all")
+    ap.add_argument("--plot-only", action="store_true",
+                    help="redraw the figure and the Markdown from the JSON")
     args = ap.parse_args(argv)
+    if args.plot_only:
+        path = C.results_path("bench_converged", args.quick)
+        out = json.loads(path.read_text())
+        C.write_text(path.with_suffix(".md"), markdown(out))
+        C.log(f"wrote {plot(out, path.with_suffix('.png'))}")
+        return 0
     facts = C.machine_facts()
     solvers = []
     for name in args.scenes.split(","):
@@ -291,6 +331,7 @@ def main(argv=None) -> int:
     C.write_json(path, out)
     md = markdown(out)
     C.write_text(path.with_suffix(".md"), md)
+    plot(out, path.with_suffix(".png"))
     print(md)
     C.log(f"wrote {path}")
     return 0
