@@ -34,6 +34,10 @@ from pathlib import Path
 ROWS_RTOL = 1e-6
 #: Sums over directions or samples reordered by psum: ~10 float32 ulps of the largest.
 SUM_RTOL = 2e-6
+#: Converged bounces (GMRES to the residual 1e-5 on either path): each within
+#: 1e-5 / (1 − ρ) of the solution (ρ <= 0.9 at this cloud's albedo), relative to the
+#: largest value of the max norm, with a factor 10 for the max norm over the RMS.
+CONVERGED_RTOL = 2e-3
 #: The global fit's evaluation: the Gram's reordered sums through the solve
 #: (condition number of the equilibrated degree-3 Legendre Gram here ~1e2).
 FIT_RTOL = 1e-4
@@ -63,7 +67,7 @@ SCRIPT = textwrap.dedent(r"""
         out["too_many"] = str(e)
 
     from shfit.fields.dense import dense_grid_sweep
-    from shfit.fields.multiscatter import bounce
+    from shfit.fields.multiscatter import bounce, bounce_operator, bounces_transfer
     from shfit.fields.poly import fit_local, fit_polynomial
     from shfit.render.image import bare_march, render_image
     from shfit.render.reference import render_reference
@@ -85,6 +89,11 @@ SCRIPT = textwrap.dedent(r"""
         r["reference"] = render_reference(vol, light, cam, directions=32, chunk=32)
         r["sweep"] = dense_grid_sweep(vol, 8, 2, directions=23)
         r["bounce"] = bounce(vol, r["sweep"], directions=23)
+        # the operator with its optical depths kept (sharded with the directions), and
+        # the converged sum through it
+        r["bounce_cached"] = bounce_operator(vol, 8, directions=23)(r["sweep"])
+        r["converged"] = bounces_transfer(vol, 8, 2, "all", directions=23,
+                                          first=r["sweep"], tol=1e-5).diffuse
         r["visibility"] = transfer_at(vol, pts, 2, directions=16)
         f = fit_polynomial(pts, r["visibility"], 3, chunk=96)
         r["fit_eval"] = f.eval(pts)
@@ -129,8 +138,9 @@ def test_sharded_equals_one_device_and_bad_input():
     err = r["err"]
     for k in ("march", "packed", "bare", "reference", "visibility"):
         assert err[k] <= ROWS_RTOL, (k, err[k])
-    for k in ("sweep", "bounce"):
+    for k in ("sweep", "bounce", "bounce_cached"):
         assert err[k] <= SUM_RTOL, (k, err[k])
+    assert err["converged"] <= CONVERGED_RTOL, err["converged"]
     for k in ("fit_eval", "local_eval"):
         assert err[k] <= FIT_RTOL, (k, err[k])
     # bad input: one line naming the value
