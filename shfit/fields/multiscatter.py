@@ -75,12 +75,14 @@ experiments/bench_converged.py: it loses a little light at every bounce, below f
 order in the grid spacing (interpolating the radiance bilinearly in the next slice
 diffuses it across the direction; a second-order scheme would need a higher-order,
 monotone interpolation in each slice, about four times the taps), and the converged
-sum compounds that loss over every order. The loss has a known cause: one application
-of ``K`` to a uniform field at albedo 1 leaves ``t + K c`` short of ``c`` at every node
-(by 0.58% of it inside a ball of optical radius 2.1 on average at 16^3, 0.39% at 32^3),
-because the visibility sweep interpolates optical depth in the next slice while the
-bounce sweep interpolates radiance, i.e. transmittance, and by convexity the latter
-lets more light through unscattered than the former lets be blocked.
+sum compounds that loss over every order. Measured: one application of ``K`` to a
+uniform field at albedo 1 leaves ``t + K c`` short of ``c`` at every node (by 0.58% of
+it on average inside a ball of optical radius 2.1 at 16^3, 0.39% at 32^3). Its cause
+is not established: the two sweeps' transmittances differ (the visibility sweep
+interpolates optical depth in the next slice, the bounce sweep radiance), but a bounce
+sweep that interpolates the radiance over ``1 − e^{-τ}`` with the visibility's own
+interpolated ``τ`` (so that a uniform source gives ``c (1 − T)`` with its own ``T``
+exactly) lost more, 0.92%, so the mismatch lies elsewhere too.
 
 Scalar albedo only (an RGB albedo would make every bounce's transfer a ``(K, 3)``
 matrix per node, through every field and renderer that carries it).
