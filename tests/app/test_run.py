@@ -194,7 +194,7 @@ def test_a_run_with_bounces_and_a_sun_adds_light_to_every_method(tmp_path):
     assert_estimate_bounds(saved)
 
 
-def test_a_converged_run_records_its_solve_and_an_unconverged_one_warns(tmp_path):
+def test_a_converged_run_records_its_solve_and_an_unconverged_one_warns(tmp_path, capsys):
     """``[render] bounces = "all"`` end to end: metrics.json records each grid's solver,
     sweeps (``iterations``) and true relative residual (docs/design.md); a solve stopped
     by ``ms_max_iter`` warns with the residual it reached and keeps its best iterate."""
@@ -202,9 +202,12 @@ def test_a_converged_run_records_its_solve_and_an_unconverged_one_warns(tmp_path
                scene={"albedo": 0.95, "phase_g": 0.6}, fit={"model": ["global"]},
                light={"sun_mode": "direct", "sun_dir": [0.3, -0.5, 0.8],
                       "sun_strength": 2.0})
-    record = run_experiment(cfg, tmp_path / "out")
+    record = run_experiment(cfg, tmp_path / "out", echo=True)
     ms = record["lighting"]["multiple_scattering"]
     assert record["lighting"]["bounces"] == "all"
+    said = capsys.readouterr().out
+    assert "every bounce (bounces = \"all\"): reference grid" in said
+    assert f"methods grid {ms['solve']['methods']['sweeps']} sweeps to residual" in said
     assert ms["iterations"] >= 1 and 0 < ms["residual"] <= cfg.render.ms_tol
     for grid in ("reference", "methods"):
         s = ms["solve"][grid]

@@ -92,6 +92,12 @@ def run_experiment(cfg: Config, out_dir, *, progress: bool = False, echo: bool =
                                    names=names, devices=devices)
     if echo:
         print(summary_table(record))
+        solves = ((record["lighting"].get("multiple_scattering") or {}).get("solve") or {})
+        if solves:
+            print("\nevery bounce (bounces = \"all\"): " + "; ".join(
+                f"{grid} grid {s['sweeps']} sweeps to residual {s['residual']:.2g}"
+                f" ({s['solver']}{'' if s['converged'] else ', NOT converged'})"
+                for grid, s in solves.items()))
         print(f"\nwrote {out}/metrics.json, config.toml, images/ in {record['wall_s']:.1f} s,"
               f" peak {format_bytes(record['peak_rss_bytes'])}")
         if page is not None:
