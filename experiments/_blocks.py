@@ -395,7 +395,10 @@ def block_devices(_name) -> list[str]:
             *table(head, rows, "ll" + "r" * 6), "", source_line("bench_devices", d)]
 
 
-#: The converged-bounce comparison's results against Mitsuba, one per albedo.
+#: The converged-bounce comparison's results against Mitsuba, one per albedo (0.9 and
+#: 0.999 were measured before the sweep interpolated the mean source and are to be
+#: measured again: `python -m experiments.mitsuba_allowances --bounces all --g
+#: 0,0.6,0.85 --albedo A --name mitsuba_converged_aA`).
 CONVERGED_MITSUBA = ("mitsuba_converged_a0.9", "mitsuba_converged_a0.99",
                      "mitsuba_converged_a0.999")
 

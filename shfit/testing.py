@@ -85,26 +85,30 @@ MS_SMALL_DIRECTIONS = 64
 #: the z-test (its bounce light floored at 5% of the mean). Each allowance is the largest
 #: figure over the scenes and bounce counts its tests run on, plus 25%.
 #:
-#: The bounce grid's own error (g = 0; the sweep's diffusion on a 16^3 grid, the
-#: transfer linear in optical depth over a segment): global N = 2 -0.8% (blob), -3.6%
-#: (sphere_cloud), -4.2% (wdas_cloud); N = 8 -2.2%, -4.1%, -3.0%; per pixel 0 (every
-#: case passes 97% of its pixels on the reference's own budget). Before the sweep took
-#: the transfer linear in optical depth, N = 2 was -39% / -11% on the clouds.
-BOUNCE_GRID_ALLOWANCE = (0.0, 0.053)
+#: The bounce grid's own error (g = 0; the sweep's diffusion on a 16^3 grid; the sweep
+#: interpolates the mean source ``I / (1 − T)``, which conserves a uniform field, so
+#: no light is lost per bounce): global N = 2 +2.5% (blob), +5.7% (sphere_cloud), +2.1%
+#: (wdas_cloud); N = 8 +0.7%, +4.9%, +3.3%; per pixel at most 0.004. (Interpolating the
+#: radiance itself lost light at every bounce: N = 2 -0.8%, -3.6%, -4.2%, N = 8 -2.2%,
+#: -4.1%, -3.0%, and the converged sum -3.8% to -9.5%; before the sweep took the transfer
+#: linear in optical depth, N = 2 was -39% / -11% on the clouds.)
+BOUNCE_GRID_ALLOWANCE = (0.005, 0.072)
 #: The similarity relation (`shfit.fields.multiscatter`: HG bounces 2..N in the reduced
 #: medium, the forward part shaded with HG), g = 0.6, grid error included. N = 8: global
-#: -14.8% (blob), +4.1% (sphere_cloud), -0.5% (wdas_cloud); per pixel 0.040, 0.089, 0.024.
-#: N = 2 (the blob only): +34.8%, per pixel 0.128; N counts the reduced medium's
+#: -14.2% (blob), +8.1% (sphere_cloud), +2.0% (wdas_cloud); per pixel 0.036, 0.102, 0.025.
+#: N = 2 (the blob only): +35.3%, per pixel 0.131; N counts the reduced medium's
 #: isotropic events, so at N = 2 our bounces hold paths of more true events than
-#: Mitsuba's ``max_depth = 3`` (on sphere_cloud and wdas_cloud +53% / +51% at N = 2,
+#: Mitsuba's ``max_depth = 3`` (on sphere_cloud and wdas_cloud +55% / +52% at N = 2,
 #: measured, not tested). Sensitivity: leaving the bounces out is -65% (N = 2, blob) and
-#: -96% to -115% (N = 8) of our bounce light in the global check.
-SIMILARITY_ALLOWANCE = {2: (0.16, 0.435), 8: (0.11, 0.185)}
+#: -92% to -114% (N = 8) of our bounce light in the global check.
+SIMILARITY_ALLOWANCE = {2: (0.164, 0.442), 8: (0.128, 0.178)}
 #: HG g < 0: bounces 2..N with the isotropic phase in the medium as it is (no negative
 #: forward peak), single scattering exact HG; measured the same way at g = -0.3: global
-#: N = 2 +6.5% (blob), +6.8% (sphere_cloud), +2.5% (wdas_cloud); N = 8 +6.5%, +6.3%,
-#: +6.7%; per pixel at most 0.026. Sensitivity: leaving the bounces out is -93% to -98%.
-NEGATIVE_G_ALLOWANCE = (0.033, 0.085)
+#: N = 2 +9.8% (blob), +14.6% (sphere_cloud), +8.5% (wdas_cloud); N = 8 +9.1%, +15.0%,
+#: +12.4%; per pixel at most 0.048 (the isotropic phase sends more light deeper than
+#: the backward one; the sweep's former loss per bounce hid part of it: +6.5% to +6.8%).
+#: Sensitivity: leaving the bounces out is -85% to -92%.
+NEGATIVE_G_ALLOWANCE = (0.06, 0.187)
 
 #: The small multiple-scattering scenes (`ms_scene`), in the tests' order.
 MS_SCENES = ("gaussian_blob", "sphere_cloud", "wdas_cloud")
@@ -113,15 +117,14 @@ MS_SCENES = ("gaussian_blob", "sphere_cloud", "wdas_cloud")
 #: Converged bounces (``bounces = "all"``, GMRES to the residual 1e-3) against
 #: ``volpath`` with ``max_depth = -1`` (unbounded, Russian roulette), measured the same
 #: way (experiments/results/mitsuba_converged_a0.99.json, 16 seeds x 256 spp). Isotropic:
-#: global -3.8% (blob), -9.5% (sphere_cloud), -6.1% (wdas_cloud), per pixel at most 0.005:
-#: more than N = 8's (-2.2%, -4.1%, -3.0%) because the 16^3 grid's sweep loses a little
-#: light at every bounce (1.7% at albedo 1 under a uniform light,
-#: tests/fields/test_multiscatter.py) and the converged sum compounds it over every
-#: order. g = 0.6 by the similarity relation: global -17.0%, -25.8%, -21.9%, per pixel
-#: 0.041, 0.104, 0.086 (the reduced medium's converged transport under-counts what HG's
-#: forward peak carries deep into these small, optically thin-ish clouds). Sensitivity:
-#: leaving the bounces out is -104% to -126% of our bounce light.
-CONVERGED_ALLOWANCE = {0.0: (0.007, 0.119), 0.6: (0.13, 0.323)}
+#: global -1.1% (blob), +0.5% (sphere_cloud), +0.3% (wdas_cloud), per pixel 0 (the grid's
+#: 0.005 kept as the floor). Before the sweep interpolated the mean source ``I / (1 − T)``
+#: it lost light at every bounce and the converged sum was -3.8%, -9.5%, -6.1% off.
+#: g = 0.6 by the similarity relation: global -16.3%, -20.8%, -19.0%, per pixel 0.039,
+#: 0.084, 0.076 (the reduced medium's converged transport under-counts what HG's forward
+#: peak carries deep into these small clouds). Sensitivity: leaving the bounces out is
+#: -100% to -121% of our bounce light.
+CONVERGED_ALLOWANCE = {0.0: (0.005, 0.015), 0.6: (0.105, 0.261)}
 
 
 def bounce_allowance(g: float, bounces) -> tuple[float, float]:

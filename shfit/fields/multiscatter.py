@@ -70,19 +70,26 @@ solution of ``(I − K) x = K t``, solved matrix-free by `shfit.fields.msolve` w
 application of `bounce_operator` (one sweep) per iteration. The operator keeps each
 direction's segment optical depths (they depend on the medium, not on the transfer)
 when they fit `OD_CACHE_BYTES`. The sweep's accuracy on a known answer (albedo 1 under
-a uniform light: the radiance is the light's everywhere) is measured by
-experiments/bench_converged.py: it loses a little light at every bounce, below first
-order in the grid spacing (interpolating the radiance bilinearly in the next slice
-diffuses it across the direction; a second-order scheme would need a higher-order,
-monotone interpolation in each slice, about four times the taps), and the converged
-sum compounds that loss over every order. Measured: one application of ``K`` to a
-uniform field at albedo 1 leaves ``t + K c`` short of ``c`` at every node (by 0.58% of
-it on average inside a ball of optical radius 2.1 at 16^3, 0.39% at 32^3). Its cause
-is not established: the two sweeps' transmittances differ (the visibility sweep
-interpolates optical depth in the next slice, the bounce sweep radiance), but a bounce
-sweep that interpolates the radiance over ``1 − e^{-τ}`` with the visibility's own
-interpolated ``τ`` (so that a uniform source gives ``c (1 − T)`` with its own ``T``
-exactly) lost more, 0.92%, so the mismatch lies elsewhere too.
+a uniform light: the radiance is the light's everywhere) is kept exactly (below); the
+sweep's diffusion across the direction is first order at best in the grid spacing (a
+second-order scheme would need a higher-order, monotone interpolation in each slice,
+about four times the taps). experiments/bench_converged.py's order study measured,
+before the interpolation below, a loss of light at every bounce (order 0.4-0.75 in the
+grid spacing) that the converged sum compounded over every order.
+
+**What is interpolated at the landing point.** Not the radiance ``I`` itself but the
+mean source along the ray, ``J = I / (1 − T)`` (``T = e^{-τ}`` with ``τ`` swept
+alongside exactly as the visibility sweep does, the optical depth bilinear in the next
+slice), and ``I = seg + e^{-od} (1 − e^{-τ̃}) J̃`` with ``τ̃``, ``J̃`` the interpolated
+values (where no medium lies ahead, ``1 − T < 1e-4``, ``J`` is the node's own source
+``α t / (4π)``, its limit). A uniform source then gives ``I = c (1 − T)`` with the
+visibility's own ``T`` at every node, so at albedo 1 ``t + K c = c`` holds to round-off
+and no light is lost or made at any bounce. Interpolating ``I`` itself (the sweep
+before) lost 0.58% of a uniform field at every application inside a ball of optical
+radius 2.1 at 16^3 (0.39% at 32^3): bilinear in the transmittance, not in the
+optical depth, it let more light through than the visibility blocks, and the converged
+sum compounded that (-9.5% of the bounce light against Mitsuba on the 16^3 procedural
+cloud, +0.5% now; N = 8 went from -4.1% to +4.9%).
 
 Scalar albedo only (an RGB albedo would make every bounce's transfer a ``(K, 3)``
 matrix per node, through every field and renderer that carries it).
@@ -266,25 +273,32 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha, od
             P = jnp.pad(prev, ((pad, pad + 1), (pad, pad + 1), (0, 0)), mode="edge")
 
             def sh(db, dc):
-                return jax.lax.dynamic_slice(P, (ib + db, ic + dc, 0), (rb, rc, C))
+                return jax.lax.dynamic_slice(P, (ib + db, ic + dc, 0),
+                                             (rb, rc, prev.shape[-1]))
 
             return ((1 - fb) * ((1 - fc) * sh(0, 0) + fc * sh(0, 1))
                     + fb * ((1 - fc) * sh(1, 0) + fc * sh(1, 1)))
 
         def slice_step(carry, xs):
-            prev_I, prev_t = carry
+            prev_I, prev_t, prev_tau = carry
             o, al, t0 = xs
-            # the landing point's transfer; past the box exit, the node's own (constant)
             t1 = jnp.where(al[..., None] > 0, bilinear(prev_t), t0)
-            # t linear in the optical depth along the segment, against σ_s e^{-τ} ds =
-            # α e^{-τ} dτ: α/(4π) (t0 ∫_0^o e^{-τ} dτ + (t1 - t0) ∫_0^o e^{-τ} τ/o dτ)
             a, b = _seg_weights(o)
             seg = scale * o[..., None] * (t0 * a[..., None] + (t1 - t0) * b[..., None])
-            I = seg + (al * jnp.exp(-o))[..., None] * bilinear(prev_I)
-            return (I, t0), I
+            # J = I / (1 - T): the mean source along the ray (its limit where no medium
+            # lies ahead: the node's own source), interpolated; 1 - T from the
+            # interpolated optical depth, as the visibility sweep
+            opac = -jnp.expm1(-prev_tau)
+            thin = opac < 1e-4
+            J = jnp.where(thin[..., None], scale * prev_t,
+                          prev_I / jnp.where(thin, 1.0, opac)[..., None])
+            tau_l = bilinear(prev_tau[..., None])[..., 0]
+            I = seg + (al * jnp.exp(-o) * -jnp.expm1(-tau_l))[..., None] * bilinear(J)
+            tau = o + al * tau_l
+            return (I, t0, tau), I
 
         zero = jnp.zeros((rb, rc, C), dt)
-        _, I = jax.lax.scan(slice_step, (zero, zero), (od, alive, Sd))
+        _, I = jax.lax.scan(slice_step, (zero, zero, zero[..., 0]), (od, alive, Sd))
         return acc + wd * flip(I), None
 
     acc, _ = jax.lax.scan(one_dir, jnp.zeros((ra, rb, rc, C), dt),

@@ -212,16 +212,17 @@ def _radial_solve(R, sigma, albedo, radii, bounces, n_mu=48, n_s=400, n_r=200):
 #: The ball's bounces against the radial solve: interior nodes (radius <= R - 2 voxels,
 #: away from the voxelised, trilinear edge), relative to the largest value of each bounce.
 #: The sweep's diffusion and the staircase ball (its volume is the voxels', the solve's
-#: the sphere's) give measured max 7.3e-2, 5.8e-2, 2.6e-2 for bounces 2, 3, 4 (mean
-#: +6.8%, +4.0%, +0.1%; 32 directions, 16^3 grid; 2.3e-2, 1.7e-2, 1.0e-2 at 32^3). The
-#: transfer taken linear in optical depth over a segment (`shfit.fields.multiscatter`, the sweep)
-#: overestimates at the ball's partly filled edge voxels; the source ``σ_s t`` taken
-#: linear in distance measured 4.9e-2, 4.3e-2, 2.5e-2 here but misses the sub-cell skin
-#: of optically thick clouds (tests/interop/test_mitsuba.py: -39% against -3.6% of the
-#: procedural cloud's bounce light at N = 2). The tolerance is the largest measured error
-#: plus 25%. Sensitivity: this grid (albedo 0.8) against the radial solve at albedo 0.7
-#: is off by 23%, 37%, 53%.
-BALL_TOL = 9e-2
+#: the sphere's: a bias upwards) give measured max 9.6e-2, 7.7e-2, 5.0e-2 for bounces 2,
+#: 3, 4 (mean +9.1%, +6.6%, +2.7%; 32 directions, 16^3 grid; 3.7e-2, 2.9e-2, 2.0e-2 at
+#: 32^3). The bounce sweep interpolates the mean source along the ray, ``I / (1 − T)``
+#: (`shfit.fields.multiscatter`), which conserves a uniform field exactly; interpolating
+#: the radiance itself measured 7.3e-2, 5.8e-2, 2.6e-2 here (mean +6.8%, +4.0%, +0.1%)
+#: but lost 0.6% of the light at every bounce, which the staircase's bias hid here and
+#: the converged sum compounded (-9.5% of the bounce light against Mitsuba on the
+#: procedural cloud, +0.5% now). The tolerance is the largest measured error plus 25%.
+#: Sensitivity: this grid (albedo 0.8) against the radial solve at albedo 0.7 is off by
+#: 23%, 37%, 53%.
+BALL_TOL = 1.2e-1
 
 
 def test_homogeneous_ball_bounces_match_radial_solve():
@@ -245,13 +246,13 @@ def test_homogeneous_ball_bounces_match_radial_solve():
 #: transport equation with that boundary condition). With a constant light of
 #: radiance 1 the converged transfer ``t + Σ u`` then has the DC coefficient
 #: ``∫ Y_0 dω = √(4π)`` at every node: an analytic answer that does not come from our
-#: sweep. On the ball below (optical radius 2.1, 16^3 grid, 32 directions) the sweep's
-#: interpolation and the two schemes' transmittances (the dense sweep's optical depth,
-#: the bounce sweep's radiance) leave max |1 - L| 2.6e-2, RMS 1.6e-2 (1.6e-2 inside the
-#: ball); at 32^3 2.3e-2 and 1.1e-2 (experiments/bench_bounces.py measures the order).
-#: The tolerance is the measured maximum plus 25%. Sensitivity: albedo 0.99 is off by
-#: 5.0e-2, 0.97 by 0.11, and N = 8 bounces by 0.12 (N = 32 equals "all" to 1e-5).
-EQUILIBRIUM_TOL = 3.2e-2
+#: sweep. The bounce sweep is built to keep it (it interpolates the mean source
+#: ``I / (1 − T)`` with the visibility sweep's own optical depth, so ``t + K c = c``
+#: node by node to float32 round-off), so what is left is the solve's: residual 1e-5,
+#: measured max |1 - L| 6.7e-6 (16^3, 32 directions). The tolerance: 10x the residual.
+#: Sensitivity: interpolating the radiance instead (the sweep before this check) is
+#: 2.6e-2 off, albedo 0.99 5.0e-2, N = 8 bounces 0.12.
+EQUILIBRIUM_TOL = 1e-4
 
 
 def _ball(n, R, sigma, albedo):
