@@ -397,10 +397,9 @@ def block_devices(_name) -> list[str]:
 
 #: The converged-bounce comparison's results against Mitsuba, one per albedo (0.9 and
 #: 0.999 were measured before the sweep interpolated the mean source and are to be
-#: measured again: `python -m experiments.mitsuba_allowances --bounces all --g
-#: 0,0.6,0.85 --albedo A --name mitsuba_converged_aA`).
-CONVERGED_MITSUBA = ("mitsuba_converged_a0.9", "mitsuba_converged_a0.99",
-                     "mitsuba_converged_a0.999")
+#: measured again, then listed here: `python -m experiments.mitsuba_allowances
+#: --bounces all --g 0,0.6,0.85 --albedo A --name mitsuba_converged_aA`).
+CONVERGED_MITSUBA = ("mitsuba_converged_a0.99",)
 
 
 def block_converged(_name) -> list[str]:

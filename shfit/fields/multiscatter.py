@@ -74,8 +74,8 @@ a uniform light: the radiance is the light's everywhere) is kept exactly (below)
 sweep's diffusion across the direction is first order at best in the grid spacing (a
 second-order scheme would need a higher-order, monotone interpolation in each slice,
 about four times the taps). experiments/bench_converged.py's order study measured,
-before the interpolation below, a loss of light at every bounce (order 0.4-0.75 in the
-grid spacing) that the converged sum compounded over every order.
+before the interpolation below (at 4e63535), a loss of light at every bounce (order
+0.4-0.75 in the grid spacing) that the converged sum compounded over every order.
 
 **What is interpolated at the landing point.** Not the radiance ``I`` itself but the
 mean source along the ray, ``J = I / (1 − T)`` (``T = e^{-τ}`` with ``τ`` swept
