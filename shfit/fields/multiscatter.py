@@ -236,19 +236,15 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha, od
     them here): ``(gx, gy, gz, C)``."""
     dt = dirs.dtype
     lo, hi = volume.bbox_min, volume.bbox_max
-    cell = (hi - lo) / jnp.asarray(res, dt)
-    perm = (axis,) + tuple(a for a in range(3) if a != axis)
+    frame = _axis_frame(volume, res, axis, dt)
+    cell, perm, g, _ = frame
     inv = tuple(int(i) for i in np.argsort(perm))
     ra, rb, rc = (res[a] for a in perm)
     C = trans.shape[-1]
-    g = grid_points(volume, res).astype(dt).transpose(perm + (3,))
-    st = ((g - lo) / volume.voxel_size - 0.5).reshape(-1, 3).T
     b_ax, c_ax = perm[1], perm[2]
     S = trans.transpose(perm + (3,))  # (ra, rb, rc, C)
     pad = 2
     scale = jnp.asarray(alpha / FOUR_PI, dt)
-
-    frame = (cell, perm, g, st)
 
     def one_dir(acc, xs):
         d, sign, wd, od = xs
