@@ -269,7 +269,8 @@ def _bounce_axis(volume, flat, res, axis, dirs, signs, w, trans, step, alpha, od
             P = jnp.pad(prev, ((pad, pad + 1), (pad, pad + 1), (0, 0)), mode="edge")
 
             def sh(db, dc):
-                return jax.lax.dynamic_slice(P, (ib + db, ic + dc, 0),
+                # one index dtype (a literal 0 is int64 under jax_enable_x64)
+                return jax.lax.dynamic_slice(P, (ib + db, ic + dc, jnp.zeros_like(ib)),
                                              (rb, rc, prev.shape[-1]))
 
             return ((1 - fb) * ((1 - fc) * sh(0, 0) + fc * sh(0, 1))
