@@ -54,22 +54,26 @@ import numpy as np
 
 from shfit.app.cache import to_json
 from shfit.app.config import Config, ConfigError, config_to_toml
-from shfit.app.run import build_camera, build_light, build_scene, build_sun
+from shfit.app.run import build_camera, build_light, build_scene
+from shfit.app.run.setup import RunSetup, ms_reference_resolution
 from shfit.core.metrics import image_metrics
 from shfit.core.volume import Volume
 from shfit.fields.base import Exact
+from shfit.fields.multiscatter import bounces_transfer
 from shfit.inverse import (
     DEFAULT_TRANSFER_RESOLUTION,
     DensityState,
+    bounce_images,
     fit_density,
     fit_light,
+    forward_image,
     sun_channel_image,
     transfer_grid,
     with_sun_channel,
 )
 from shfit.io.images import read_exr, write_exr, write_png
 from shfit.io.volumes import atomic_write, save_volume
-from shfit.render.image import Camera, relight, render_image, transfer_images
+from shfit.render.image import Camera, render_image, transfer_images
 from shfit.scene.lighting import pixel_directions, project_sh, sh_radiance
 from shfit.transport.sun import Sun
 
@@ -100,9 +104,11 @@ def load_targets(cfg: Config) -> tuple[list[Camera], list[np.ndarray], list[Path
     if ic.fit_sun_dir and cfg.light.sun_mode != "direct":
         raise ConfigError(f"{src}: [inverse] fit_sun_dir: needs [light] sun_mode = 'direct'"
                           f" (a directional sun to recover); got {cfg.light.sun_mode!r}")
-    if ic.what == "light" and cfg.scene.phase_g != 0.0:
-        raise ConfigError(f"{src}: [scene] phase_g: what = 'light' fits the isotropic"
-                          f" phase only (0); got {cfg.scene.phase_g}")
+    if ic.fit_sun_dir and cfg.render.scatters:
+        raise ConfigError(f"{src}: [inverse] fit_sun_dir: not with [render] bounces ="
+                          f" {cfg.render.bounces!r} (the bounce light's sun channel is of"
+                          " one direction); recover the direction with bounces = 1, then"
+                          " fit the light at [light] sun_dir with the bounces")
     paths = [cfg.resolve_path(p) for p in names]
     if ic.what == "light" and len(paths) != 1:
         raise ConfigError(f"{src}: [inverse] target: what = 'light' takes one image;"
@@ -209,14 +215,46 @@ def run_invert(cfg: Config, out, *, echo: bool = True) -> dict:
     return record
 
 
-def _invert_light(cfg: Config, out: Path, cam: Camera, target, echo) -> dict:
-    vol = build_scene(cfg).volume
-    bands = cfg.sh.bands
-    sun = build_sun(cfg)
+def _light_model(cfg: Config, cam: Camera, echo) -> dict:
+    """The forward model of the light fit, the config's physics: the exact-SH transfer
+    images of the view (with the direct sun's channel), the phase ``[scene] phase_g``
+    and, for ``[render] bounces`` > 1 or ``"all"``, the bounce light's transfer images
+    (`shfit.inverse.bounce_images` of the reference's grid, as `shfit run` renders its
+    reference: `shfit.app.run.bounces.stage_multiple_scattering`)."""
+    setup = RunSetup.from_config(cfg, probes=False)
+    vol, sun, bands = setup.volume, setup.sun, cfg.sh.bands
     t0 = time.perf_counter()
     field = Exact(vol, bands, cfg.visibility.directions)
     ti = transfer_images(vol, field, cam, sun=sun)
-    t_ti = time.perf_counter() - t0
+    model = dict(vol=vol, sun=sun, field=field, ti=ti, extra=(), phase_g=setup.phase_g,
+                 transfer_images_s=time.perf_counter() - t0, bounces=cfg.render.bounces)
+    rc = cfg.render
+    if rc.scatters:
+        t0 = time.perf_counter()
+        res = ms_reference_resolution(cfg, vol)
+        b = bounces_transfer(vol, res, bands, rc.bounces, phase_g=setup.phase_g,
+                             sun_dir=None if sun is None else sun.direction,
+                             solver=rc.ms_solver, tol=rc.ms_tol, max_iter=rc.ms_max_iter,
+                             **setup.transfer_kw)
+        if b.solve is not None and not b.solve.converged:
+            print(f"shfit invert: warning: the bounces' solve stopped at residual"
+                  f" {b.solve.residual:.3g} > [render] ms_tol {rc.ms_tol:g} after"
+                  f" {b.solve.sweeps} sweeps ([render] ms_max_iter)")
+        model["extra"] = bounce_images(vol, b, cam, phase_g=setup.phase_g, sun=sun)
+        model["ms"] = dict(grid=list(res), seconds=time.perf_counter() - t0,
+                           solve=None if b.solve is None else b.solve.as_dict())
+        if echo:
+            print(f"light: bounces {rc.bounces!r} on a {res[0]}x{res[1]}x{res[2]} grid in"
+                  f" {model['ms']['seconds']:.1f} s")
+    return model
+
+
+def _invert_light(cfg: Config, out: Path, cam: Camera, target, echo) -> dict:
+    bands = cfg.sh.bands
+    m = _light_model(cfg, cam, echo)
+    vol, sun, field, ti, extra, g = (m["vol"], m["sun"], m["field"], m["ti"], m["extra"],
+                                     m["phase_g"])
+    t_ti = m["transfer_images_s"]
     t0 = time.perf_counter()
     weights = None
     if cfg.inverse.pixel_weights == "coverage":
@@ -230,8 +268,8 @@ def _invert_light(cfg: Config, out: Path, cam: Camera, target, echo) -> dict:
     else:
         sun_guess = None if sun is None else sun.direction
     fit = fit_light(target, vol, ti, cam, bands=bands, weights=weights, sun_dir=sun_guess,
-                    phase_g=cfg.scene.phase_g if sun is not None else 0.0,
-                    fit_sun_dir=fit_dir, sun_step=field.step if fit_dir else None)
+                    phase_g=g, fit_sun_dir=fit_dir,
+                    sun_step=field.step if fit_dir else None, extra_images=extra)
     t_fit = time.perf_counter() - t0
     sh = np.asarray(fit.light_sh, np.float64)
     doc = dict(bands=bands, sh=sh.tolist(), cond=fit.cond, ridge=fit.ridge,
@@ -247,18 +285,25 @@ def _invert_light(cfg: Config, out: Path, cam: Camera, target, echo) -> dict:
     dirs = jnp.asarray(pixel_directions(H, 2 * H), jnp.float32)
     write_exr(out / "light.exr", np.asarray(sh_radiance(jnp.asarray(sh, jnp.float32), dirs)))
     guess = project_sh(build_light(cfg), bands)
-    before = relight(ti, guess, sun=sun)
+    before = forward_image(ti, guess, phase_g=g, sun=sun, extra_images=extra)
     ti_after = ti
     if fit_dir:  # the sun's channel at the recovered direction
         ti_after = with_sun_channel(ti, sun_channel_image(vol, cam, np.asarray(fit.sun_dir),
                                                           step=field.step))
-    after = relight(ti_after, fit.light_sh,
-                    sun=None if sun is None else Sun(np.asarray(fit.sun_dir, np.float64),
-                                                     np.maximum(fit.sun_strength, 0.0)))
+    after = forward_image(ti_after, fit.light_sh, phase_g=g, extra_images=extra,
+                          sun=None if sun is None else Sun(
+                              np.asarray(fit.sun_dir, np.float64),
+                              np.maximum(fit.sun_strength, 0.0)))
     _write_image(out / "images", "before", before)
     _write_image(out / "images", "after", after)
     cloud = np.asarray(ti.t_far) < CLOUD_T_FAR  # pixels the cloud covers
+    # the forward model the fit used: the config's physics (never a silent other one)
+    model = dict(phase_g=g, bounces=m["bounces"], sun=None if sun is None else "direct",
+                 transfer="exact_sh", directions=cfg.visibility.directions)
+    if "ms" in m:
+        model["ms"] = m["ms"]
     rec = dict(bands=bands, pixel_weights=cfg.inverse.pixel_weights, cond=fit.cond,
+               model=model,
                ridge=fit.ridge, residual=fit.residual,
                before=image_metrics(before, target), after=image_metrics(after, target),
                cloud_pixels=int(cloud.sum()),
@@ -276,7 +321,8 @@ def _invert_light(cfg: Config, out: Path, cam: Camera, target, echo) -> dict:
                               wall_s=sf.wall_s,
                               angle_to_config_deg=_angle_deg(sd, sun.direction))
     if echo:
-        print(f"light: {bands} bands, cond {fit.cond:.3g}, residual {fit.residual:.3g};"
+        print(f"light: {bands} bands, phase g = {g:g}, bounces {m['bounces']!r},"
+              f" cond {fit.cond:.3g}, residual {fit.residual:.3g};"
               f" against the target: FLIP {rec['before']['flip']:.4f} (before) ->"
               f" {rec['after']['flip']:.4f} (after), rel. MSE on the cloud's"
               f" {rec['cloud_pixels']} pixels {rec['cloud_rel_mse_before']:.3g} ->"

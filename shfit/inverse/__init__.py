@@ -22,7 +22,10 @@ from .light import SUN_SCAN_DIRECTIONS as SUN_SCAN_DIRECTIONS
 from .light import SUN_TOL as SUN_TOL
 from .light import LightFit as LightFit
 from .light import SunDirFit as SunDirFit
+from .light import bounce_images as bounce_images
 from .light import fit_light as fit_light
+from .light import forward_image as forward_image
+from .light import phase_columns as phase_columns
 from .light import sun_channel_image as sun_channel_image
 from .light import with_sun_channel as with_sun_channel
 
@@ -42,7 +45,10 @@ __all__ = [
     "ADAM_EPS",
     "LightFit",
     "SunDirFit",
+    "bounce_images",
     "fit_light",
+    "forward_image",
+    "phase_columns",
     "sun_channel_image",
     "with_sun_channel",
     "RIDGE_ULPS",

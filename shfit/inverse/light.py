@@ -29,6 +29,23 @@ condition number of the equilibrated Gram and solves the three right-hand sides 
 that one factor. With an RGB albedo the design differs per channel and each channel
 gets its own factor (`shfit.fields.poly.factor_batched`, three systems).
 
+**Phase and bounces: the forward physics.** With an HG phase of asymmetry ``g`` every
+pixel sees its ray's effective light ``l'(d) = E(d) l`` (`shfit.scene.phase`:
+``E_{ki}(d) = 4π Σ_j G_{kij} g^{l_j} Y_j(d)``, linear in ``l``), so the SH columns of
+the design are the *phase-folded* transfer images ``X_i(p) = Σ_k P_k(p) E_{ki}(d_p)``
+(`phase_columns`; ``g = 0`` leaves ``P`` as it is), the same for the three colours, and
+the solve stays one factor. The bounces (``extra_images``: the transfer images of
+`shfit.fields.multiscatter.ms_fields`, the diffuse part with ``g = 0`` and the forward
+part with the run's ``g``, as `shfit.render.image.ms_image` shades them) are linear in
+the light too: their folded columns add to the single-scattering ones, and their sun
+channels to the sun's column. The model is then exactly the forward renderer's image
+before its per-part clamp at zero (`forward_image`), so a target rendered with the
+config's bounces and phase is fitted with the same physics. A fit whose forward model
+leaves the bounces or the phase out makes up for them with a wrong light (issue 27:
+on a held-out cloud at albedo 0.95 and 3 bounces the isotropic single-scattering fit
+matched the image to 0.2% while bands 0-1 were 67% off; experiments/bench_inverse_physics.py
+measures both).
+
 *Ridge rule.* ``lambda = RIDGE_ULPS * eps(dtype) * trace(G_eq) / K`` on the equilibrated
 Gram (``trace(G_eq) / K = 1``): a perturbation of the size of the round-off that forming
 ``G`` in the working precision already made, so it costs no accuracy the data had (the
@@ -92,8 +109,9 @@ from shfit.core.sh import fibonacci_rule, sh_basis
 from shfit.core.volume import Volume, default_step, is_concrete
 from shfit.fields.base import Exact
 from shfit.fields.poly import GramFactor, factor_batched, solve_batched
-from shfit.render.image import Camera, TransferImages, transfer_images
-from shfit.scene.phase import hg
+from shfit._internal.chunks import chunked_map
+from shfit.render.image import Camera, TransferImages, relight, transfer_images
+from shfit.scene.phase import check_g, effective_light, hg, phase_light
 from shfit.transport.march import DEFAULT_RAY_CHUNK, check_chunk, march_record, segment, setup_rays
 from shfit.transport.visibility import transmittance
 
@@ -119,6 +137,9 @@ __all__ = [
     "LightFit",
     "SunDirFit",
     "fit_light",
+    "bounce_images",
+    "forward_image",
+    "phase_columns",
     "sun_channel_image",
     "with_sun_channel",
     "RIDGE_ULPS",
@@ -236,23 +257,109 @@ def _light_normal_equations(P, t_far, Y, albedo, b, bg, w):
     return jax.vmap(one, in_axes=(0, 1))(albedo, b)
 
 
-def _design(ti: TransferImages, bands: int, background: bool, sun_dir, phase_g):
-    """Columns ``P`` (in-scattering, per unit albedo) and ``Y`` (background, per unit
-    ``T_far``) of the design; with a sun channel one more column each (the sun's
-    ``4π p(s·d) P_sun`` and, since a directional sun is not seen in the sky, zero)."""
+#: Pixels per chunk of `phase_columns` (its per-pixel ``K x K`` effective-light matrix:
+#: 4096 x 25 x 25 floats = 10 MB at 5 bands).
+PHASE_CHUNK = 4096
+
+
+def phase_columns(P: Float[Array, "N K"], dirs: Float[Array, "N 3"], phase_g: float,
+                  bands: int) -> Float[Array, "N K"]:
+    """The phase-folded SH columns of transfer ``P`` (module docstring, "Phase and
+    bounces"): ``X_i(p) = Σ_k P_k(p) E_{ki}(d_p)``, so that ``X @ l`` is the image's
+    in-scattering ``Σ_k P_k l'_k(d)`` under HG ``phase_g`` (``P`` itself when ``g = 0``).
+    Chunked over pixels (`PHASE_CHUNK`)."""
+    g = check_g(phase_g)
+    if g == 0.0:
+        return P
+    K = bands * bands
+    dt = P.dtype
+    M = 4 * math.pi * phase_light(jnp.eye(K, dtype=dt), g, bands)  # (K, Kp, K_light)
+    return _phase_columns(P, dirs.astype(dt), M)
+
+
+@jax.jit
+def _phase_columns(P, dirs, M):
+    def one(Pc, dc):
+        return jnp.einsum("nk,nki->ni", Pc, effective_light(M, dc),
+                          precision=jax.lax.Precision.HIGHEST)
+
+    return chunked_map(one, P, min(PHASE_CHUNK, P.shape[0]), dirs)
+
+
+def _check_extra(ti: TransferImages, extra_images) -> tuple:
+    """``extra_images`` as a tuple of ``(TransferImages, g)`` of ``ti``'s view, bands and
+    sun channel (`fit_light`)."""
+    out = []
+    for i, item in enumerate(extra_images):
+        if not (isinstance(item, tuple | list) and len(item) == 2
+                and isinstance(item[0], TransferImages)):
+            raise ValueError(f"extra_images[{i}]: expected (TransferImages, phase_g)")
+        tx, gx = item
+        if tx.transfer.shape != ti.transfer.shape or tx.has_sun != ti.has_sun:
+            raise ValueError(f"extra_images[{i}]: transfer images of shape"
+                             f" {tx.transfer.shape} (sun channel: {tx.has_sun}); expected"
+                             f" the view's {ti.transfer.shape} (sun channel: {ti.has_sun})")
+        out.append((tx, check_g(gx, f"extra_images[{i}] phase_g")))
+    return tuple(out)
+
+
+def _design(ti: TransferImages, bands: int, background: bool, sun_dir, phase_g,
+            extra=()):
+    """Columns ``P`` (in-scattering, per unit albedo: the phase-folded SH columns of the
+    single scattering and of every ``extra`` part, summed) and ``Y`` (background, per
+    unit ``T_far``) of the design; with a sun channel one more column each (the sun's
+    ``Σ_parts 4π p_g(s·d) P_sun`` and, since a directional sun is not seen in the sky,
+    zero)."""
     K = bands * bands
     C = ti.transfer.shape[-1]
-    P = ti.transfer.reshape(-1, C)
-    dt = P.dtype
+    dt = ti.transfer.dtype
     d = ti.dirs.reshape(-1, 3).astype(dt)
+    parts = ((ti, phase_g),) + tuple(extra)
+    P = sum(phase_columns(tx.transfer.reshape(-1, C)[:, :K], d, gx, bands)
+            for tx, gx in parts)
     Y = sh_basis(d, bands)
     if ti.has_sun:
         mu = d @ jnp.asarray(sun_dir, dt)
-        P = jnp.concatenate([P[:, :K], P[:, K:] * (4 * math.pi * hg(mu, phase_g))[:, None]],
-                            axis=1)
+        col = sum(tx.transfer.reshape(-1, C)[:, K] * (4 * math.pi * hg(mu, gx))
+                  for tx, gx in parts)
+        P = jnp.concatenate([P, col[:, None]], axis=1)
         Y = jnp.concatenate([Y, jnp.zeros((Y.shape[0], 1), dt)], axis=1)
     return P, ti.t_far.reshape(-1).astype(dt), Y, jnp.broadcast_to(ti.albedo, (3,)).astype(dt), \
         jnp.asarray(1.0 if background else 0.0, dt)
+
+
+def bounce_images(volume: Volume, bounces, camera: Camera, *, phase_g: float = 0.0,
+                  sun=None, **kw) -> tuple:
+    """A view's bounce light as `fit_light`'s ``extra_images``: the transfer images of a
+    `shfit.fields.multiscatter.Bounces`' ``diffuse`` grid (with ``g = 0``) and, when it
+    has one, its ``forward`` grid (with ``phase_g``, the bounces' own), as
+    `shfit.render.image.ms_image` renders them (``kw``: `transfer_images`' step,
+    occupancy ...; ``sun``: the direct sun whose channel the grids carry)."""
+    from shfit.fields.multiscatter import ms_fields
+
+    K = int(bounces.diffuse.shape[-1]) - int(sun is not None)
+    bands = int(round(math.sqrt(K)))
+    out = []
+    for grid, g in ((bounces.diffuse, 0.0), (bounces.forward, check_g(phase_g))):
+        if grid is None:
+            continue
+        sky, sun_T = ms_fields(volume, grid, bands, sun=sun)
+        out.append((transfer_images(volume, sky, camera, sun=sun, sun_field=sun_T, **kw),
+                    float(g)))
+    return tuple(out)
+
+
+def forward_image(ti: TransferImages, light_sh, *, phase_g: float = 0.0, sun=None,
+                  extra_images=(), background="light") -> Float[Array, "H W 3"]:
+    """The image `fit_light` models, as the renderer makes it: ``ti`` relit under HG
+    ``phase_g`` (`shfit.render.image.relight`, with the background) plus each
+    ``(TransferImages, g)`` of ``extra_images`` (the bounces) relit with its own phase
+    and no background, each part's in-scattering clamped at zero as the run clamps
+    it."""
+    img = relight(ti, light_sh, background=background, phase_g=phase_g, sun=sun)
+    for tx, gx in _check_extra(ti, extra_images):
+        img = img + relight(tx, light_sh, background=None, phase_g=gx, sun=sun)
+    return img
 
 
 def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
@@ -260,7 +367,7 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
               ridge: float | None = None, background: bool = True,
               weights: Float[Array, "H W"] | None = None, sun_dir=None,
               phase_g: float = 0.0, fit_sun_dir: bool = False,
-              sun_step: float | None = None) -> LightFit:
+              sun_step: float | None = None, extra_images=()) -> LightFit:
     """Recover SH environment lighting from one image of a known medium.
 
     Args:
@@ -283,11 +390,20 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
             real sky's cone of view, fitted with few bands, pulls ``l`` away from the
             map's projection (experiments/bench_inverse.py; ``light.rows`` of
             experiments/results/bench_inverse.json).
-        sun_dir, phase_g: with transfer images that carry a direct sun's channel
-            (`shfit.render.image.transfer_images(..., sun=...)`), the sun's strength (RGB) is
-            one more linear unknown; its column is ``4π p(s·d)`` times that channel, so
-            ``sun_dir`` (towards the sun) is needed when ``phase_g != 0``. The SH part
-            is the isotropic one (``phase_g`` only enters the sun's column).
+        phase_g: the HG asymmetry the image was rendered with (module docstring, "Phase
+            and bounces"): the SH columns are the phase-folded transfer images
+            (`phase_columns`), and the sun's column is ``4π p(s·d)`` times its channel.
+        sun_dir: with transfer images that carry a direct sun's channel
+            (`shfit.render.image.transfer_images(..., sun=...)`), the sun's strength (RGB)
+            is one more linear unknown; ``sun_dir`` (towards the sun) is needed when any
+            part's phase is not isotropic.
+        extra_images: further light paths of the same view, each ``(TransferImages,
+            phase_g)`` (the bounces: the transfer images of
+            `shfit.fields.multiscatter.ms_fields`'s fields, the diffuse part with
+            ``g = 0``, the forward part with the run's ``g``), with the sun channel
+            exactly when ``field_or_transfer_images`` has one; their folded columns add to
+            the design (`forward_image` is the model's image). Not with
+            ``fit_sun_dir`` (their sun channel is of one direction).
         fit_sun_dir: also recover the direct sun's *direction* (module docstring, "Sun
             direction"): ``volume`` is needed (the sun's transmittance is marched for
             each candidate direction), a sun channel of the transfer images is
@@ -316,7 +432,12 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
     have = int(round(math.sqrt(K)))
     if have * have != K or K < 1:
         raise ValueError(f"field_or_transfer_images: {K} channels is not an SH count (L*L)")
-    if ti.has_sun and phase_g != 0.0 and sun_dir is None:
+    phase_g = check_g(phase_g)
+    if fit_sun_dir and len(extra_images):
+        raise ValueError("extra_images with fit_sun_dir=True: the bounces' sun channel is"
+                         " of one sun direction (recover the direction without them)")
+    extra = _check_extra(ti, extra_images)
+    if ti.has_sun and sun_dir is None and any(gx != 0.0 for _, gx in ((ti, phase_g),) + extra):
         raise ValueError(f"phase_g={phase_g}: the sun's column needs sun_dir=...")
     dir_known = sun_dir is not None or fit_sun_dir
     if sun_dir is not None:
@@ -337,7 +458,7 @@ def fit_light(image: Float[Array, "H W 3"], volume: Volume | None,
     if fit_sun_dir:
         sun_dir, sun_fit, ti = _fit_sun_direction(
             volume, camera, ti, have, b, w, background, float(phase_g), sun_dir, sun_step)
-    P, t_far, Y, albedo, bg = _design(ti, have, background, sun_dir, float(phase_g))
+    P, t_far, Y, albedo, bg = _design(ti, have, background, sun_dir, phase_g, extra)
     coeffs, cond, r_used, norms = _solve_light(P, t_far, Y, albedo, b, bg, w, ridge)
     pred = albedo * (P @ coeffs) + bg * t_far[:, None] * (Y @ coeffs)
     sw = jnp.sqrt(w)[:, None]

@@ -47,7 +47,14 @@ from shfit.inverse import (
     volume_mass,
     with_sun_channel,
 )
-from shfit.render.image import Camera, full_occupancy, relight, render_image, transfer_images
+from shfit.render.image import (
+    Camera,
+    TransferImages,
+    full_occupancy,
+    relight,
+    render_image,
+    transfer_images,
+)
 from shfit.scene import lighting as L
 from shfit.scene import scenes as scenes
 from shfit.transport.sun import Sun
@@ -57,6 +64,7 @@ from shfit.transport.sun import Sun
 #: cond 4.4e3, error 5.6e-4), the factor 8 is headroom for the summation order.
 LIGHT_ROUNDOFF_ULPS = 8.0
 EPS32 = float(np.finfo(np.float32).eps)
+EPS64 = float(np.finfo(np.float64).eps)
 #: Relative noise of the noisy-light test (the issue's 1%).
 NOISE = 0.01
 #: Mass recovery of the blob (the issue's 5%).
@@ -408,6 +416,59 @@ def test_cli_invert_light(invert_light_cfg, tmp_path, capsys):
     assert "cond" in stdout
 
 
+def test_cli_invert_light_with_the_configs_physics(tmp_path, capsys):
+    """``[scene] phase_g = 0.6`` and ``[render] bounces = 3``: the CLI fits with that
+    physics (exact-SH transfer images folded with the phase, plus the bounce light of
+    the reference's grid), so a target rendered with it (built here from the library's
+    parts) gives its light back to the normal equations' round-off, and ``invert.json``
+    states the model."""
+    import json
+
+    from shfit.app.config import load_config
+    from shfit.app.run import RunSetup
+    from shfit.fields.multiscatter import bounces_transfer
+    from shfit.inverse import bounce_images, forward_image
+    from shfit.io.images import write_exr
+
+    text = INVERT_TINY.replace("albedo = 0.9", "albedo = 0.9\nphase_g = 0.6")
+    text += "\n[render]\nbounces = 3\n"
+    p = tmp_path / "physics.toml"
+    p.write_text(text)
+    setup = RunSetup.from_config(load_config(p), probes=False)
+    vol, cam = setup.volume, setup.camera
+    ti = transfer_images(vol, Exact(vol, 2, 16), cam)
+    b = bounces_transfer(vol, vol.shape, 2, 3, phase_g=0.6, **setup.transfer_kw)
+    extra = bounce_images(vol, b, cam, phase_g=0.6)
+    l_true = L.project_sh(_sky(8, 16), 2)
+    write_exr(tmp_path / "target.exr", np.asarray(
+        forward_image(ti, l_true, phase_g=0.6, extra_images=extra)))
+    out = tmp_path / "out"
+    code, stdout, err = _cli(["invert", p, "--out", out], capsys)
+    assert code == 0, err
+    doc = json.loads((out / "light_sh.json").read_text())
+    rec = json.loads((out / "invert.json").read_text())
+    assert rec["model"]["phase_g"] == 0.6 and rec["model"]["bounces"] == 3
+    assert rec["model"]["ms"]["grid"] == list(vol.shape)
+    # the target passed through a float32 EXR: its round-off beside the solve's
+    assert _rel(jnp.asarray(doc["sh"], jnp.float32), l_true) \
+        <= LIGHT_ROUNDOFF_ULPS * EPS32 * doc["cond"]
+    assert "phase g = 0.6, bounces 3" in stdout
+
+
+def test_cli_invert_sun_dir_with_bounces_refused(invert_light_cfg, tmp_path, capsys):
+    """The bounces' sun channel is of one direction: ``fit_sun_dir`` with bounces > 1
+    is refused before any work, naming both keys."""
+    cfg, _ = invert_light_cfg
+    text = cfg.read_text().replace(
+        'what = "light"', 'what = "light"\nfit_sun_dir = true\n[render]\nbounces = 2')
+    cfg.write_text(text.replace("map_height = 8", 'map_height = 8\nsun_mode = "direct"\n'
+                                "sun_strength = 1.0"))
+    code, _, err = _cli(["invert", cfg, "--out", tmp_path / "bad"], capsys)
+    assert code == 2
+    needle = "[inverse] fit_sun_dir: not with [render] bounces = 2"
+    assert len(err.strip().splitlines()) == 1 and needle in err, err
+
+
 def _sun_config(tmp_path, sun_problem):
     """`INVERT_TINY` with ``sun_problem``'s blob and a direct sun (the truth as the
     config's [light] sun), the target that problem's image, ``fit_sun_dir = true``
@@ -545,3 +606,117 @@ def test_cli_invert_density_resumes_after_kill(tmp_path, capsys, monkeypatch):
     assert len(rec["loss"]) == 4 and rec["loss"][:2] == first
     assert (out / "density.npz").is_file() and (out / "density.vol").is_file()
     assert (out / "loss.png").is_file()
+
+
+# --------------------------------------------------------------------------------------
+# The light with the forward physics: HG phase, direct sun, bounces (issue 27)
+
+#: The phase of the forward-physics tests (the default config's).
+PHASE_G = 0.6
+
+
+def _physics_problem(dtype=jnp.float32):
+    """The light problem's blob and view with a direct sun, its exact-SH transfer images
+    and its bounce light (3 bounces at g = 0.6 on a 6^3 grid: the diffuse and the
+    forward part), in ``dtype``."""
+    from shfit.fields.multiscatter import bounces_transfer
+    from shfit.inverse import bounce_images
+
+    vol = scenes.gaussian_blob(12, width=0.3, peak=1.0, sigma_scale=4.0).volume
+    vol = Volume(vol.density.astype(dtype), vol.bbox_min, vol.bbox_max, vol.sigma_scale,
+                 vol.albedo)
+    cam = Camera((0.0, -3.5, 0.8), fov=40.0, width=20, height=20)
+    field = transfer_grid(vol, 12, BANDS, directions=64)
+    l_true = L.project_sh(_sky(dtype=dtype), BANDS)
+    sun = Sun((0.4, 0.3, 0.85), (5.0, 4.5, 4.0))
+    ti = transfer_images(vol, field, cam, sun=sun)
+    b = bounces_transfer(vol, 6, BANDS, 3, phase_g=PHASE_G, sun_dir=sun.direction,
+                         directions=32)
+    extra = bounce_images(vol, b, cam, phase_g=PHASE_G, sun=sun)
+    return vol, cam, ti, extra, sun, l_true
+
+
+@pytest.fixture(scope="module")
+def physics_problem():
+    """`_physics_problem` in float32."""
+    return _physics_problem()
+
+
+def test_phase_columns_are_the_renderers_phase(physics_problem):
+    """``phase_columns(P) @ l`` is the in-scattering `relight` shades under HG (before
+    its clamp, which a positive sky never reaches), and ``P`` itself at g = 0."""
+    from shfit.inverse import phase_columns
+
+    _, cam, ti, _, _, l_true = physics_problem
+    K = BANDS * BANDS
+    P = ti.transfer.reshape(-1, K + 1)[:, :K]
+    d = ti.dirs.reshape(-1, 3)
+    assert phase_columns(P, d, 0.0, BANDS) is P
+    ours = (phase_columns(P, d, PHASE_G, BANDS) @ l_true).reshape(cam.height, cam.width, 3)
+    nosun = TransferImages(ti.transfer[..., :K], ti.t_far, ti.dirs, ti.albedo, ti.samples)
+    want = relight(nosun, l_true, background=None, phase_g=PHASE_G) / ti.albedo
+    # float32 einsums of O(1) terms over K = 9 products each (two orders of summation)
+    np.testing.assert_allclose(ours, want, rtol=1e-5, atol=1e-5 * float(jnp.max(want)))
+
+
+def test_light_with_phase_sun_and_bounces(x64):
+    """An image rendered with g = 0.6, a direct sun and 3 bounces gives its light and
+    sun back to the normal equations' round-off when the fit has the same physics; the
+    isotropic single-scattering fit of the same image (the old model) is far off.
+
+    In float64: the sun's forward lobe at g = 0.6 is nearly a combination of the SH
+    columns in this 40-degree view (cond of the equilibrated Gram 1.7e5, measured), past
+    float32's `COND_LIMIT_F32` = 1e5, where the automatic ridge biases the light by
+    design (`test_light_phase_sun_float32_is_ridged` states what float32 gives)."""
+    from shfit.inverse import forward_image
+
+    vol, cam, ti, extra, sun, l_true = _physics_problem(jnp.float64)
+    img = forward_image(ti, l_true, phase_g=PHASE_G, sun=sun, extra_images=extra)
+    fit = fit_light(img, vol, ti, cam, phase_g=PHASE_G, sun_dir=sun.direction,
+                    extra_images=extra)
+    assert float(fit.ridge) < 1e-12  # below COND_LIMIT_F64: no automatic ridge
+    tol = LIGHT_ROUNDOFF_ULPS * EPS64 * float(fit.cond)
+    assert _rel(fit.light_sh, l_true) <= tol
+    assert _rel(fit.sun_strength, jnp.asarray(sun.irradiance, jnp.float64)) <= tol
+    again = forward_image(ti, fit.light_sh, phase_g=PHASE_G, sun=Sun(sun.direction,
+                          np.asarray(fit.sun_strength)), extra_images=extra)
+    assert _rel(again, img) <= tol
+    wrong = fit_light(img, vol, ti, cam, sun_dir=sun.direction)  # g = 0, no bounces
+    assert _rel(wrong.light_sh, l_true) > 1e6 * tol  # guard: the physics matters here
+
+
+def test_light_phase_sun_float32_is_ridged(physics_problem):
+    """The same fit in float32: the Gram's condition passes `COND_LIMIT_F32`, the
+    automatic ridge ``lambda_max / limit`` is applied and reported, and the fitted image
+    still matches the target to the ridge's size (the light's bias is what the ridge
+    trades for stability: 43% on bands 0-2 here, measured; fewer bands, a wider view or
+    float64 remove it)."""
+    from shfit.fields.poly.gram import COND_LIMIT_F32
+    from shfit.inverse import forward_image
+
+    vol, cam, ti, extra, sun, l_true = physics_problem
+    img = forward_image(ti, l_true, phase_g=PHASE_G, sun=sun, extra_images=extra)
+    fit = fit_light(img, vol, ti, cam, phase_g=PHASE_G, sun_dir=sun.direction,
+                    extra_images=extra)
+    assert float(fit.cond) > COND_LIMIT_F32
+    # the ridge is lambda_max / limit, and the equilibrated Gram's trace / m = 1 puts
+    # lambda_max in [1, m] (m = 9 SH columns + the sun's)
+    m = BANDS * BANDS + 1
+    assert 1.0 / COND_LIMIT_F32 <= float(fit.ridge) <= m / COND_LIMIT_F32
+    # a ridge of 1e-5 relative on unit-diagonal normal equations moves the residual by
+    # about sqrt(ridge) of the data's norm (3e-3): 1e-2 is that with headroom
+    assert float(fit.residual) <= 1e-2
+
+
+def test_light_physics_bad_input(physics_problem):
+    vol, cam, ti, extra, sun, _ = physics_problem
+    img = np.ones((cam.height, cam.width, 3), np.float32)
+    with pytest.raises(ValueError, match="extra_images\\[0\\]"):
+        fit_light(img, vol, ti, cam, sun_dir=sun.direction, extra_images=[ti])
+    nosun = TransferImages(ti.transfer[..., :-1], ti.t_far, ti.dirs, ti.albedo, ti.samples)
+    with pytest.raises(ValueError, match="sun channel"):
+        fit_light(img, vol, ti, cam, sun_dir=sun.direction, extra_images=[(nosun, 0.0)])
+    with pytest.raises(ValueError, match="fit_sun_dir"):
+        fit_light(img, vol, ti, cam, fit_sun_dir=True, extra_images=extra)
+    with pytest.raises(ValueError, match="phase_g"):
+        fit_light(img, vol, ti, cam, sun_dir=sun.direction, phase_g=1.5)
