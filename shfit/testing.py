@@ -15,6 +15,8 @@ here. The invariant itself is stated in the test module's docstring.
   `bounce_allowance`);
 - the scene pieces: `agreement_sky`, `agreement_camera`;
 - our side: `pixel_image` (our reference in Mitsuba's pixels, plus ``extra``),
+  `pixel_visibility` (its costly part, shared by every light of a medium and view),
+  `fine_camera`,
   `bounces_extra` (our bounces 2..N as that ``extra``), `footprint_residual`,
   `reference_budget`, `covered_pixels`;
 - the check: `agreement_check` (the three conditions of the invariant, a summary).
@@ -184,17 +186,48 @@ def footprint_residual(fine: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray
             lap.reshape(H, s, W, s, 3).mean(axis=(1, 3)))
 
 
-def pixel_image(vol, env, cam, extra=None, **light):
+def fine_camera(cam):
+    """``cam`` at `SUPERSAMPLE` times its pixels (our side of a Mitsuba pixel)."""
+    from shfit.core.camera import Camera
+
+    s = SUPERSAMPLE
+    return Camera(cam.origin, cam.target, fov=cam.fov, width=cam.width * s,
+                  height=cam.height * s)
+
+
+def pixel_visibility(vol, cam, sun_dir=None):
+    """The reference's per-direction visibility images of ``cam``'s `fine_camera` at
+    `DIRECTIONS` (`shfit.render.reference.reference_visibility_images`, with the sun
+    channel of ``sun_dir``): the costly part of `pixel_image`, which depends on the
+    medium's density and ``sigma_scale`` and the view alone, so one serves every light,
+    phase, albedo and sun of that direction (``pixel_image(..., visibility=...)``)."""
+    from shfit.render.reference import reference_visibility_images
+
+    return reference_visibility_images(vol, fine_camera(cam), directions=DIRECTIONS,
+                                       sun_dir=sun_dir)
+
+
+def pixel_image(vol, env, cam, extra=None, *, visibility=None, phase_g=0.0, sun=None):
     """Our image in Mitsuba's pixels (`SUPERSAMPLE` x `SUPERSAMPLE` sub-pixel means of
     the reference at `DIRECTIONS`, plus ``extra(camera)``): ``(ours, fine,
-    bounce_light)``, the fine image and the pixel means of ``extra`` alone."""
-    from shfit.core.camera import Camera
-    from shfit.render.reference import render_reference
+    bounce_light)``, the fine image and the pixel means of ``extra`` alone.
+    ``visibility``: `pixel_visibility` of ``vol`` and ``cam`` (with the sun channel when
+    ``sun`` is given), shaded here under ``env``, ``phase_g``, ``sun`` and ``vol``'s
+    albedo (`shfit.render.reference.shade_reference`), in place of
+    `shfit.render.reference.render_reference`."""
+    from shfit.render.reference import render_reference, shade_reference
+    from shfit.render.transfer import compose, resolve_background
 
     s, size = SUPERSAMPLE, cam.width
-    fine_cam = Camera(cam.origin, cam.target, fov=cam.fov, width=size * s, height=size * s)
-    fine = np.asarray(render_reference(vol, env, fine_cam, directions=DIRECTIONS, **light),
-                      np.float64)
+    fine_cam = fine_camera(cam)
+    if visibility is None:
+        fine = render_reference(vol, env, fine_cam, directions=DIRECTIONS, phase_g=phase_g,
+                                sun=sun)
+    else:
+        ti = shade_reference(visibility, env, directions=DIRECTIONS, phase_g=phase_g,
+                             sun=sun, albedo=vol.albedo_rgb)
+        fine = compose(ti, np.eye(3, dtype=ti.transfer.dtype), resolve_background("light", env))
+    fine = np.asarray(fine, np.float64)
     bounce_light = np.zeros((size, size, 3))
     if extra is not None:
         more = np.asarray(extra(fine_cam), np.float64)

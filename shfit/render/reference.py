@@ -43,7 +43,8 @@ from shfit.transport.march import DEFAULT_RAY_CHUNK, Occupancy
 from shfit.transport.sun import Sun, SunExact
 from shfit.transport.visibility import transmittance
 
-__all__ = ["render_reference", "render_reference_images", "DEFAULT_REFERENCE_DIRECTIONS"]
+__all__ = ["render_reference", "render_reference_images", "reference_visibility_images",
+           "shade_reference", "DEFAULT_REFERENCE_DIRECTIONS"]
 
 #: Directions of the reference's quadrature (spherical Fibonacci).
 DEFAULT_REFERENCE_DIRECTIONS = 1024
@@ -71,24 +72,52 @@ def render_reference_images(volume: Volume, env: Environment, camera: Camera, *,
     g = check_g(phase_g)
     if sun is not None and not isinstance(sun, Sun):
         raise ValueError(f"sun={type(sun).__name__}: expected a shfit.transport.sun.Sun or None")
-    dirs, wts = sphere_rule(int(directions), rule, volume.density.dtype)
-    if light == "cell":
-        Ld = cell_radiance(env, dirs, wts)
-    elif light == "point":
-        Ld = env.radiance(dirs)
-    else:
+    if light not in ("cell", "point"):
         raise ValueError(f"light={light!r}: expected 'cell' or 'point'")
-    wL = (wts[:, None] * Ld).astype(volume.density.dtype)  # (D, 3)
-    sstep = default_step(volume, shadow_step)
-
     if g == 0.0 and sun is None:
+        dirs, wts = sphere_rule(int(directions), rule, volume.density.dtype)
+        wL = (wts[:, None] * _radiance(env, dirs, wts, light)).astype(volume.density.dtype)
+        sstep = default_step(volume, shadow_step)
+
         def fn(points):
             return transmittance(volume, points, dirs, step=sstep) @ wL
 
         return packed_transfer_images(volume, fn, 3, camera, step=step, chunk=chunk,
                                       field_chunk=field_chunk, occupancy=occupancy)
 
-    sun_T = None if sun is None else SunExact(volume, sun.direction, sstep)
+    vis = reference_visibility_images(
+        volume, camera, directions=directions, step=step, shadow_step=shadow_step, rule=rule,
+        chunk=chunk, field_chunk=field_chunk, occupancy=occupancy,
+        sun_dir=None if sun is None else sun.direction)
+    return shade_reference(vis, env, directions=directions, rule=rule, light=light,
+                           phase_g=g, sun=sun)
+
+
+def _radiance(env: Environment, dirs, wts, light: str):
+    """The rule's per-direction radiance: ``"cell"`` (`cell_radiance`) or ``"point"``."""
+    if light == "cell":
+        return cell_radiance(env, dirs, wts)
+    if light == "point":
+        return env.radiance(dirs)
+    raise ValueError(f"light={light!r}: expected 'cell' or 'point'")
+
+
+def reference_visibility_images(volume: Volume, camera: Camera, *,
+                                directions: int = DEFAULT_REFERENCE_DIRECTIONS,
+                                step: float | None = None, shadow_step: float | None = None,
+                                rule: str = "fibonacci", chunk: int = DEFAULT_RAY_CHUNK,
+                                field_chunk: int = 2048, occupancy: Occupancy | None = None,
+                                sun_dir=None) -> TransferImages:
+    """The reference's per-direction visibility images (module docstring): ``C = D``
+    channels ``(1/4π) Σ_n w_n V(x_n, ω_d)`` per pixel for the sphere rule's ``D``
+    directions (``rule``, ``directions``), plus, with ``sun_dir``, the exact shadow
+    march's ``(1/4π) Σ_n w_n T(x_n → sun)`` as a sun channel (``has_sun``). What they
+    hold is the medium's and the view's alone: `shade_reference` turns them into the
+    image under any light, phase, albedo and a sun of that direction, which is what
+    `render_reference_images` does with a phase or a sun."""
+    dirs, _ = sphere_rule(int(directions), rule, volume.density.dtype)
+    sstep = default_step(volume, shadow_step)
+    sun_T = None if sun_dir is None else SunExact(volume, sun_dir, sstep)
 
     def fn_dirs(points):
         V = transmittance(volume, points, dirs, step=sstep)  # (F, D)
@@ -97,12 +126,39 @@ def render_reference_images(volume: Volume, env: Environment, camera: Camera, *,
         return jnp.concatenate([V, sun_T.eval(points)[:, None]], axis=1)
 
     D = dirs.shape[0]
-    ti = packed_transfer_images(volume, fn_dirs, D + (sun is not None), camera, step=step,
-                                chunk=chunk, field_chunk=field_chunk, occupancy=occupancy)
-    sun_arrays = None if sun is None else (jnp.asarray(sun.direction, wL.dtype),
-                                           jnp.asarray(sun.irradiance, wL.dtype))
-    rgb = _contract_phase(ti.transfer, ti.dirs, dirs, wL, g, sun_arrays)
-    return TransferImages(rgb, ti.t_far, ti.dirs, ti.albedo, ti.samples)
+    return packed_transfer_images(volume, fn_dirs, D + (sun_T is not None), camera,
+                                  step=step, chunk=chunk, field_chunk=field_chunk,
+                                  occupancy=occupancy, has_sun=sun_T is not None)
+
+
+def shade_reference(vis: TransferImages, env: Environment, *,
+                    directions: int = DEFAULT_REFERENCE_DIRECTIONS, rule: str = "fibonacci",
+                    light: str = "cell", phase_g: float = 0.0, sun: Sun | None = None,
+                    albedo=None) -> TransferImages:
+    """`reference_visibility_images` shaded: each pixel's per-direction visibility
+    contracted with ``4π p(ω_d·d) w_d L_d`` (the sphere rule ``directions``/``rule`` the
+    images were made with; ``light`` as `render_reference_images`), plus the sun
+    channel's ``4π E p(s·d)`` when ``sun`` is given (its direction must be the
+    channel's; a sun channel is ignored without ``sun``). ``albedo``: RGB in place of
+    the images' (the visibility does not depend on it). ``C = 3`` `TransferImages`."""
+    g = check_g(phase_g)
+    dt = vis.transfer.dtype
+    dirs, wts = sphere_rule(int(directions), rule, dt)
+    D = dirs.shape[0]
+    if vis.transfer.shape[-1] != D + vis.has_sun:
+        raise ValueError(f"shade_reference: images of {vis.transfer.shape[-1]} channels"
+                         f" (sun channel: {vis.has_sun}); expected {D} directions of"
+                         f" rule {rule!r}" + (" + the sun's" if vis.has_sun else ""))
+    if sun is not None and not vis.has_sun:
+        raise ValueError("shade_reference: sun given but the images have no sun channel"
+                         " (reference_visibility_images(..., sun_dir=sun.direction))")
+    wL = (wts[:, None] * _radiance(env, dirs, wts, light)).astype(dt)  # (D, 3)
+    V = vis.transfer if sun is not None or not vis.has_sun else vis.transfer[..., :D]
+    sun_arrays = None if sun is None else (jnp.asarray(sun.direction, dt),
+                                           jnp.asarray(sun.irradiance, dt))
+    rgb = _contract_phase(V, vis.dirs, dirs, wL, g, sun_arrays)
+    a = vis.albedo if albedo is None else jnp.broadcast_to(jnp.asarray(albedo, dt), (3,))
+    return TransferImages(rgb, vis.t_far, vis.dirs, a, vis.samples)
 
 
 @jax.jit

@@ -89,6 +89,7 @@ from shfit.testing import (  # noqa: E402 - what the tests share with the benchm
     bounces_extra,
     ms_scene,
     pixel_image,
+    pixel_visibility,
 )
 from shfit.testing import MS_SCENES as MS_NAMES  # noqa: E402
 
@@ -277,16 +278,41 @@ def _dump(tmp_path, name, ours, mean):
     return out
 
 
+@functools.cache
+def _visibility(scene: str, size: int):
+    """`pixel_visibility` of ``scene`` (`SCENES`, or `MS_SCENES` at `MS_SMALL`) at the
+    agreement camera of ``size`` pixels, with `SUN_DIR`'s channel, once per process:
+    every light, phase, albedo and sun of these tests shades the same visibility
+    (`shfit.render.reference.shade_reference`), so the tests of one scene pay for its
+    shadow rays once. Returns it with the density and ``sigma_scale`` it holds."""
+    vol = (MS_SCENES if size == MS_SMALL else SCENES)[scene]()
+    from shfit.transport.sun import Sun
+
+    sun_dir = Sun(SUN_DIR, SUN_IRRADIANCE).direction  # the unit vector the tests' sun has
+    return (pixel_visibility(vol, agreement_camera(size), sun_dir), np.asarray(vol.density),
+            float(vol.sigma_scale))
+
+
 def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.0, 0.0),
-           **light):
+           scene=None, **light):
     """The agreement invariant (module docstring) of our reference against Mitsuba's
     seeds on one scene (any square camera); ``light`` (``phase_g``, ``sun``) goes to both
     renderers; ``extra(camera)`` adds to our image (the bounces 2..N of multiple
     scattering), and Mitsuba renders with ``max_depth``. ``allowance``: ``(per pixel,
     global)`` stated errors of the bounces as fractions of their light, added to the
     per-pixel budget ``b`` and to the global budget (`BOUNCE_GRID_ALLOWANCE`,
-    `SIMILARITY_ALLOWANCE`)."""
-    ours, fine, bounce_light = pixel_image(vol, env, cam, extra, **light)
+    `SIMILARITY_ALLOWANCE`). ``scene``: the name of ``vol``'s medium for `_visibility`
+    (the sun, if any, of `SUN_DIR`)."""
+    vis = None
+    if scene is not None:
+        vis, density, sigma_scale = _visibility(scene, cam.width)
+        # the shared visibility is of this very medium (the albedo may differ)
+        assert np.array_equal(density, np.asarray(vol.density)), scene
+        assert sigma_scale == float(vol.sigma_scale), scene
+        sun = light.get("sun")
+        assert sun is None or np.allclose(sun.direction, np.asarray(SUN_DIR) / np.linalg.norm(
+            SUN_DIR)), sun
+    ours, fine, bounce_light = pixel_image(vol, env, cam, extra, visibility=vis, **light)
     samples = sm.render_mitsuba_seeds(vol, env, cam, spp=SPP, seeds=range(SEEDS),
                                       variant=VARIANT, max_depth=max_depth, **light)
     ok, summary, mean = agreement_check(ours, fine, bounce_light, samples, env, cam,
@@ -301,7 +327,7 @@ def _agree(name, vol, env, cam, tmp_path, extra=None, max_depth=2, allowance=(0.
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(SCENES))
 def test_agreement(name, tmp_path):
-    _agree(name, SCENES[name](), agreement_sky(), agreement_camera(), tmp_path)
+    _agree(name, SCENES[name](), agreement_sky(), agreement_camera(), tmp_path, scene=name)
 
 
 @pytest.mark.slow
@@ -319,7 +345,7 @@ def test_hg_agreement(scene, g, tmp_path):
     difference over the covered pixels by +84 (g = 0.6) and -48 (g = -0.3), against a
     bound of about 1.5 to 3 (check 3)."""
     _agree(f"hg_{scene}_{g}", SCENES[scene](), agreement_sky(), agreement_camera(), tmp_path,
-           phase_g=g)
+           scene=scene, phase_g=g)
 
 
 @pytest.mark.slow
@@ -333,7 +359,7 @@ def test_sun_agreement(g, tmp_path):
 
     sun = Sun(SUN_DIR, SUN_IRRADIANCE)
     _agree(f"sun_{g}", SCENES["gaussian_blob"](), agreement_sky(sun=False),
-           agreement_camera(), tmp_path, phase_g=g, sun=sun)
+           agreement_camera(), tmp_path, scene="gaussian_blob", phase_g=g, sun=sun)
 
 
 #: `test_pixel_definition`: Mitsuba's box-filtered pixels against our reference averaged
@@ -403,7 +429,7 @@ def test_multiple_scattering_agreement(bounces, tmp_path):
         return ms_image(vol, grid, jnp.asarray(l), camera, sun=sun)
 
     _agree(f"ms_{bounces}", vol, env, agreement_camera(), tmp_path, extra=extra,
-           max_depth=bounces + 1, sun=sun)
+           max_depth=bounces + 1, scene="gaussian_blob", sun=sun)
 
 
 # --------------------------------------------------------------------------------------
@@ -423,7 +449,7 @@ def _ms_agree(scene, g, bounces, tmp_path):
     return _agree(f"ms_{scene}_{g}_{bounces}", vol, env, agreement_camera(MS_SMALL), tmp_path,
                   extra=bounces_extra(vol, env, sun, bounces, g),
                   max_depth=-1 if bounces == "all" else bounces + 1,
-                  allowance=allowance, phase_g=g, sun=sun)
+                  allowance=allowance, scene=scene, phase_g=g, sun=sun)
 
 
 @pytest.mark.slow

@@ -47,3 +47,42 @@ def test_reference_images_are_rgb():
     # the reference is relightable too (its channels are RGB radiance)
     rt = render_reference_images(vol, sky(32), cam, directions=32)
     assert rt.transfer.shape == (12, 16, 3)
+
+
+#: Float32 round-off of the two summation orders of the same quadrature (per sample
+#: ``Σ_d V w_d L_d`` then over samples, against over samples per direction, then over the
+#: directions): 32 directions and ~40 samples of O(1) terms, a few ulps of 1.2e-7 each.
+SPLIT_RTOL = 1e-5
+
+
+def test_visibility_images_shade_to_the_reference():
+    """`reference_visibility_images` then `shade_reference` is `render_reference_images`:
+    the same numbers under a phase and a sun (the same code path), to round-off at
+    g = 0 without a sun (the other summation order); one visibility shades any albedo
+    and ignores its sun channel without a sun; bad input names what is wrong."""
+    import pytest
+
+    from shfit.render.reference import reference_visibility_images, shade_reference
+    from shfit.transport.sun import Sun
+
+    vol = scenes.sphere_cloud(12, sigma_scale=6.0, albedo=0.8).volume
+    cam = Camera((0.2, -3.0, 0.3), (0.0, 0.0, 0.0), fov=45.0, width=10, height=8)
+    env, sun = sky(32), Sun((0.3, -0.5, 0.8), (2.0, 1.8, 1.5))
+    vis = reference_visibility_images(vol, cam, directions=32, sun_dir=sun.direction)
+    assert vis.has_sun and vis.transfer.shape == (8, 10, 33)
+    want = render_reference_images(vol, env, cam, directions=32, phase_g=0.6, sun=sun)
+    got = shade_reference(vis, env, directions=32, phase_g=0.6, sun=sun)
+    np.testing.assert_array_equal(np.asarray(got.transfer), np.asarray(want.transfer))
+    want0 = render_reference_images(vol, env, cam, directions=32)
+    got0 = shade_reference(vis, env, directions=32)  # the sun channel ignored
+    np.testing.assert_allclose(got0.transfer, want0.transfer, rtol=SPLIT_RTOL,
+                               atol=SPLIT_RTOL * float(np.max(want0.transfer)))
+    red = shade_reference(vis, env, directions=32, albedo=(0.5, 0.2, 0.1))
+    np.testing.assert_array_equal(np.asarray(red.albedo), np.float32([0.5, 0.2, 0.1]))
+    with pytest.raises(ValueError, match="64 directions"):
+        shade_reference(vis, env, directions=64)
+    nosun = reference_visibility_images(vol, cam, directions=32)
+    with pytest.raises(ValueError, match="no sun channel"):
+        shade_reference(nosun, env, directions=32, sun=sun)
+    with pytest.raises(ValueError, match="light='area'"):
+        render_reference_images(vol, env, cam, directions=32, phase_g=0.6, light="area")
