@@ -25,7 +25,12 @@ Outputs in ``DIR``:
   true`` at the direction recovered from the image (`shfit.inverse.light.fit_light`,
   ``sun_init = "scan"`` or ``"config"`` for the guess); ``light_sh.json`` then also
   holds ``"sun": {"dir": [x, y, z], "strength": [r, g, b]}`` and ``invert.json`` a
-  ``sun_fit`` record (the solve, and the angle to ``[light] sun_dir``).
+  ``sun_fit`` record (the solve, and the angle to ``[light] sun_dir``). The light is
+  fitted under the config's physics (`_light_model`): the HG phase ``[scene] phase_g``,
+  the direct sun, and for ``[render] bounces`` > 1 or ``"all"`` the bounce light of the
+  reference's multiple-scattering grid (`shfit.app.run.setup.ms_reference_resolution`)
+  as further transfer images of the view; ``invert.json`` ``model`` records which
+  (``phase_g``, ``bounces``, ``sun``, and ``ms``: the grid, its time and solve).
 - ``what = "density"``: ``density.npz`` and ``density.vol`` (`shfit.io.volumes.save_volume`),
   ``loss.png`` (image loss per iteration), ``checkpoint.npz`` (the optimiser's state,
   written atomically every ``checkpoint_every`` iterations; a rerun after a kill resumes
@@ -37,7 +42,8 @@ Outputs in ``DIR``:
 
 Every file is written atomically. Bad input (no target, a missing or unreadable target,
 a target whose size is not the camera's, a count of ``origins`` that is not the count of
-targets, ``fit_sun_dir`` without a direct sun or with ``what = "density"``) is a
+targets, ``fit_sun_dir`` without a direct sun, with ``what = "density"`` or with
+bounces) is a
 `shfit.app.config.ConfigError` naming the key or file: exit status 2.
 """
 

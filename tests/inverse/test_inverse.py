@@ -18,6 +18,12 @@ Invariants:
   guess 20 degrees away (and by the CLI from its coarse scan) to the float32 round-off
   of the projected residual over its sensitivity, the light and the sun's strength then
   to the light fit's own round-off;
+- the light with the forward physics (HG g = 0.6, a direct sun, 3 bounces as extra
+  transfer images): `phase_columns` is the renderer's phase; in float64 the light and
+  the sun's strength come back to ``LIGHT_ROUNDOFF_ULPS * eps * cond`` while the
+  isotropic single-scattering model of the same image is far off; in float32 the
+  Gram's condition passes `COND_LIMIT_F32` and the automatic ridge is bounded and
+  reported; ``shfit invert`` fits with the config's physics and records it;
 - ``shfit invert``: a light run writes ``light_sh.json`` (``bands``, ``sh`` in
   ``sh_basis`` order; with ``fit_sun_dir`` also ``sun``) and ``light.exr`` and fits the
   target better than its guess; bad
