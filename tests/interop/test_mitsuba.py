@@ -50,6 +50,12 @@ Sensitivity (measured on the blob at these settings): Mitsuba at albedo 0.9 agai
 ours at 0.85 (a 5.6% error in the scattered light) fails check 3 (summed difference
 -3.9 against a bound of 2.0); ours at 0.9 passes (0.48).
 
+Our side of every agreement test of one medium and view shades one per-direction
+visibility (`_visibility`: `shfit.testing.pixel_visibility`, computed once per process
+and scene; `shfit.render.reference.shade_reference` gives each light, phase, albedo and
+sun the numbers `render_reference` gives, `tests/render/test_reference.py`), so the
+shadow rays are marched once per scene, not once per case.
+
 On failure the test writes our image, Mitsuba's mean and ``|difference|`` (EXR and PNG)
 under pytest's ``tmp_path`` and prints the folder.
 """
