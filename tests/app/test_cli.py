@@ -273,9 +273,10 @@ def test_ablation_resumes_after_sigkill(tiny, tmp_path):
     for name in ("error_vs_samples.png", "error_vs_degree.png", "speed_vs_error.png",
                  "gallery.png"):
         assert (out / "plots" / name).is_file(), name
-    # a third run does nothing new
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0
+    # a third run (in this process: no second interpreter to start) does nothing new
+    from shfit.app.cli import main
+
+    assert main(cmd[3:]) == 0
     assert len(_results(results)) == 4
 
 

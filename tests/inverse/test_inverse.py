@@ -78,9 +78,11 @@ MASS_TOL = 0.05
 #: Blob extinction: peak optical depth through the centre ~1.1, so the views see
 #: through it (the mass is then fixed by the attenuation of the sky behind it).
 SIGMA_SCALE = 1.5
-#: Adam at learning rate 0.1 from density 0.01 overshoots the mass by up to 38% near
-#: iteration 33 and settles within 4% from iteration ~75 (measured: 2.2% at 150).
-DENSITY_ITERATIONS = 100
+#: Adam at `DENSITY_LR` from density 0.01 overshoots the mass (+46% at iteration 20,
+#: -10% at 30) and settles within 1% from iteration ~45 (measured: -0.9% at 45, +0.7%
+#: at 50, +1.0% at 70; the loss at 50 is 0.9% of the first). At 0.1 it took ~75.
+DENSITY_ITERATIONS = 50
+DENSITY_LR = 0.2
 #: Iterations over which the loss must fall monotonically.
 MONOTONE_ITERATIONS = 10
 #: Central differences in float64 with step 1e-5 on densities of O(1): truncation
@@ -292,7 +294,7 @@ def test_density_recovery_blob():
     bands, dirs, its = 2, 16, DENSITY_ITERATIONS
     vol, light, targets = _blob_targets(8, _ring(4, 16), bands, dirs)
     fit = fit_density(targets, light, bbox=(vol.bbox_min, vol.bbox_max), resolution=8,
-                      iterations=its, learning_rate=0.1, sigma_scale=SIGMA_SCALE,
+                      iterations=its, learning_rate=DENSITY_LR, sigma_scale=SIGMA_SCALE,
                       bands=bands, init_density=0.01, transfer_directions=dirs)
     assert fit.volume.shape == (8, 8, 8)
     assert fit.loss.shape == (its,) and fit.seconds.shape == (its,)
