@@ -104,12 +104,12 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from shfit._internal.chunks import chunked_map
 from shfit._internal.optx import result_name
 from shfit.core.sh import fibonacci_rule, sh_basis
 from shfit.core.volume import Volume, default_step, is_concrete
 from shfit.fields.base import Exact
 from shfit.fields.poly import GramFactor, factor_batched, solve_batched
-from shfit._internal.chunks import chunked_map
 from shfit.render.image import Camera, TransferImages, relight, transfer_images
 from shfit.scene.phase import check_g, effective_light, hg, phase_light
 from shfit.transport.march import DEFAULT_RAY_CHUNK, check_chunk, march_record, segment, setup_rays
