@@ -25,8 +25,8 @@ import math
 
 import numpy as np
 
-__all__ = ["field_rel_rms", "rel_mse", "psnr", "flip", "image_error", "image_metrics",
-           "FLIP_NEGATIVE_TOL"]
+__all__ = ["field_rel_rms", "rel_mse", "psnr", "flip", "flip_ldr", "image_error",
+           "image_metrics", "FLIP_NEGATIVE_TOL"]
 
 #: Negative values down to ``-FLIP_NEGATIVE_TOL * max(ref)`` are clipped to zero before
 #: FLIP (round-off and the ringing of truncated SH lighting); below that is an error.
@@ -100,6 +100,25 @@ def flip(img, ref, **parameters) -> tuple[float, np.ndarray]:
     err, mean, _ = flip_evaluator.evaluate(b, a, "HDR", inputsRGB=False, applyMagma=False,
                                            computeMeanError=True, parameters=parameters)
     return float(mean), np.asarray(err)[..., 0]
+
+
+def flip_ldr(img, ref) -> float:
+    """Mean LDR-FLIP error of two 8-bit sRGB images ``(H, W, 3)`` uint8 (or sRGB values
+    in ``[0, 1]``): what a user sees on a display, e.g. a page's frame against the
+    tone-mapped PNG of a render (``flip_evaluator.evaluate`` in "LDR" mode)."""
+    import flip_evaluator
+
+    def srgb(x):
+        x = np.asarray(x)
+        x = x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
+        return np.ascontiguousarray(np.clip(x, 0.0, 1.0))
+
+    a, b = (np.ascontiguousarray(x, np.float32)
+            for x in _pair(srgb(img), srgb(ref), "flip_ldr", ndim=3))
+    _, mean, _ = flip_evaluator.evaluate(b, a,
+                                         "LDR", inputsRGB=True, applyMagma=False,
+                                         computeMeanError=True)
+    return float(mean)
 
 
 def image_error(img, ref) -> tuple[dict, np.ndarray]:

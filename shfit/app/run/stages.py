@@ -44,6 +44,7 @@ from shfit.app.run.bounces import (
     stage_sun,
 )
 from shfit.app.run.setup import RunSetup, dense_resolution
+from shfit.app.viewer.orbit import ORBIT_KEY, orbit_terms
 from shfit.core import metrics as metrics
 from shfit.fields import tucker as tk
 from shfit.fields.base import Exact, storage_dtype_for, store
@@ -158,6 +159,7 @@ def stage_dense(setup: RunSetup, cache: Cache, keep: dict | None = None
         if keep is not None:
             keep["dense"] = (field, sun_T) if not separate else _viewer_images_with_ms(
                 setup, field, sun_T, None, None)
+            keep.setdefault(ORBIT_KEY, {})["dense"] = orbit_terms(setup, field, sun_T)
 
         def draw():
             img = setup.render(field, sun_T)
@@ -280,6 +282,8 @@ def stage_fit(setup: RunSetup, model: str, samples: Samples, keep: dict | None =
     if keep is not None:
         keep[model] = (field, sun_T) if ms_field is None else _viewer_images_with_ms(
             setup, field, sun_T, ms_field, ms_sun)
+        keep.setdefault(ORBIT_KEY, {})[model] = orbit_terms(setup, field, sun_T, ms_field,
+                                                            ms_sun)
 
     def draw():
         img = setup.render(field, sun_T)

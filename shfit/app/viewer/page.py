@@ -20,6 +20,7 @@ import base64
 import html
 import json
 import math
+import sys
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -30,6 +31,14 @@ from shfit.io.images import srgb_oetf
 from shfit.io.volumes import atomic_write
 
 from .light import light_basis
+from .orbit import (
+    ORBIT_KEY,
+    load_orbit_method,
+    load_orbit_volume,
+    orbit_methods,
+    orbit_payload,
+    save_orbit,
+)
 from .store import (
     REFERENCE,
     TRANSFER_DIR,
@@ -187,7 +196,8 @@ def _fill_template(title: str, payload: dict) -> str:
 
 def viewer_html(images: dict, light, *, metrics: dict | None = None,
                 initial: str | None = None, title: str = "shfit viewer",
-                sun: dict | None = None) -> str:
+                sun: dict | None = None, orbit: tuple | None = None,
+                notes: list | None = None) -> str:
     """The page's HTML for in-memory transfer images.
 
     Args:
@@ -201,6 +211,10 @@ def viewer_html(images: dict, light, *, metrics: dict | None = None,
         title: the page title.
         sun: initial controls of the page's added sun lobe (``azimuth_deg``,
             ``elevation_deg``, ``size_deg``).
+        orbit: ``(OrbitVolume, [OrbitMethod, ...])`` for the page's orbit mode
+            (`shfit.app.viewer.orbit`), or None (relighting of the one view only).
+        notes: a list that receives the notices of packing the orbit data (grids
+            downsampled to fit the page).
 
     Returns:
         One self-contained HTML document (float16 base64 data, no external resources).
@@ -239,7 +253,13 @@ def viewer_html(images: dict, light, *, metrics: dict | None = None,
                    light_sh=sh.tolist(), albedo=albedo.tolist(), dirs=dirs_b64,
                    env_map=bg, initial=initial, methods=methods, sun=s,
                    phase_g=float(light.phase_g), direct_sun=direct,
-                   scene=(metrics.get("scene") if isinstance(metrics, dict) else None))
+                   scene=(metrics.get("scene") if isinstance(metrics, dict) else None),
+                   orbit=None)
+    if orbit is not None:
+        vol, oms = orbit
+        payload["orbit"], raised = orbit_payload(vol, oms, light, _f16_b64)
+        if notes is not None:
+            notes.extend(raised)
     return _fill_template(title, payload)
 
 
@@ -294,11 +314,21 @@ def write_viewer(run_dir, out_html=None, method: str | None = None) -> Path:
         names = [n for n in names if n in (method, REFERENCE)]
     images = {n: load_transfer_images(run_dir, n) for n in names}
     light = load_light(run_dir)
+    orbit = None
+    in_orbit = [n for n in orbit_methods(run_dir) if n in names]
+    if in_orbit:
+        K = int(light.sh.shape[0])
+        orbit = (load_orbit_volume(run_dir), [load_orbit_method(run_dir, n, K)
+                                              for n in in_orbit])
     out = Path(out_html) if out_html is not None else run_dir / "images" / VIEWER_FILE
     scene = metrics.get("scene", {}) if isinstance(metrics.get("scene"), dict) else {}
     title = f"shfit viewer: {scene.get('name', run_dir.name)}"
+    notes: list[str] = []
     page = viewer_html(images, light, metrics=metrics,
-                       initial=method, title=title, sun=_sun_from_config(run_dir))
+                       initial=method, title=title, sun=_sun_from_config(run_dir),
+                       orbit=orbit, notes=notes)
+    for line in notes:
+        print(f"shfit view: {line}", file=sys.stderr)
     atomic_write(out, page)
     return out
 
@@ -306,7 +336,13 @@ def write_viewer(run_dir, out_html=None, method: str | None = None) -> Path:
 def write_run_viewer(run_dir, setup, kept: dict) -> Path:
     """What ``shfit run`` does with ``[output] viewer = true``, after ``metrics.json``:
     the kept methods' transfer images (`run_transfer_images`) and the run's light saved
-    under ``RUN_DIR/transfer/`` (`save_run_transfer`), then the page (`write_viewer`)."""
+    under ``RUN_DIR/transfer/``, each kept method's orbit grids under ``RUN_DIR/orbit/``
+    (``kept[ORBIT_KEY]``, `shfit.app.viewer.orbit.save_orbit`), then the page
+    (`write_viewer`)."""
+    kept = dict(kept)
+    terms = kept.pop(ORBIT_KEY, None)
+    if terms:
+        save_orbit(run_dir, setup.volume, setup.camera, setup.render_step, terms)
     images = run_transfer_images(setup, kept)
     save_run_transfer(run_dir, images, setup.light_sh, setup.env, phase_g=setup.phase_g,
                       sun=setup.sun)
