@@ -101,6 +101,9 @@ def test_run_writes_complete_record(tiny, tmp_path, capsys):
         assert meth["samples"] == 60 and meth["model"] == name
         assert meth["field_rel_rms"] > 0 and meth["cond"] > 0
     assert m["methods"]["reference"]["image"]["rel_mse"] == 0
+    # the floor every render pays, and each render as a multiple of it in the summary
+    assert m["render"]["bare_march_s"] > 0 and m["render"]["bare_march_compile_s"] >= 0
+    assert "x bare march" in stdout
     assert (out / "images" / "dense_flip.png").is_file()
     assert (out / "images" / "gallery.png").is_file()
     assert "| method |" in stdout and "reference" in stdout
@@ -115,6 +118,9 @@ def test_run_writes_complete_record(tiny, tmp_path, capsys):
     for name in ("reference", "exact_sh", "dense", "global", "local"):
         assert (out / "transfer" / f"{name}.npz").is_file(), name
     assert (out / "transfer" / "light.npz").is_file()
+    # orbit mode's data: the density and each SH method but exact SH (no grid of its own)
+    assert sorted(p.stem for p in (out / "orbit").glob("*.npz")) == ["dense", "global",
+                                                                     "local", "volume"]
     assert (out / "images" / "viewer.html").is_file() and "viewer.html" in stdout
     if helpers.available():
         _page_shows_the_pngs(out)

@@ -149,12 +149,17 @@ def test_summary_table():
         "global": {"storage_bytes": 480, "precompute_s": 0.25, "render_s": 0.012,
                    "compile_s": 2.0, "field_rel_rms": 0.031234,
                    "image": {"psnr_db": 31.234, "flip": 0.05}},
-    }}
+    }, "render": {"bare_march_s": 0.008}}
     lines = summary_table(m).splitlines()
-    assert lines[0].startswith("| method | storage | precompute s | render s |")
+    assert lines[0].startswith("| method | storage | precompute s | render s | x bare march |")
     assert len(lines) == 4
-    assert lines[2] == ("| reference | 6.9 kB | 0.00 | 1.235 | 0.50 | - | - | 0.0000 |")
-    assert lines[3] == ("| global | 480 B | 0.25 | 0.012 | 2.00 | 0.0312 | 31.23 | 0.0500 |")
+    assert lines[2] == ("| reference | 6.9 kB | 0.00 | 1.235 | 154.32 | 0.50 | - | - |"
+                        " 0.0000 |")
+    assert lines[3] == ("| global | 480 B | 0.25 | 0.012 | 1.50 | 2.00 | 0.0312 | 31.23 |"
+                        " 0.0500 |")
+    # a record without the floor (written before it was measured): "-" in its column
+    del m["render"]
+    assert summary_table(m).splitlines()[3].startswith("| global | 480 B | 0.25 | 0.012 | - |")
 
 
 def test_to_json_makes_arrays_lists_and_non_finite_null():

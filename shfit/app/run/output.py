@@ -119,6 +119,20 @@ def _ms_approximation(g: float) -> str:
     return "isotropic phase for bounces 2..N (g < 0: no similarity scaling)"
 
 
+def bare_march_floor(setup: RunSetup) -> dict:
+    """``metrics.json``'s ``render``: the floor every method's render pays, the bare
+    march (`shfit.render.image.bare_march`: the same rays, step, occupancy and early
+    termination with no field) at the run's camera, timed as the cheap methods'
+    ``render_s`` are (a first call, then one compiled call): ``bare_march_s`` and
+    ``bare_march_compile_s``."""
+    from shfit._internal.timing import timed
+    from shfit.render import image as render
+
+    _, run_s, comp_s = timed(lambda: render.bare_march(setup.volume, setup.camera,
+                                                       **setup.render_kw), repeat=True)
+    return dict(bare_march_s=run_s, bare_march_compile_s=comp_s)
+
+
 def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
                 wall_s: float, extra=None) -> dict:
     """Image errors, images, gallery and ``metrics.json`` (last); returns the metrics.
@@ -126,6 +140,7 @@ def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
     ``extra``: a callable returning keys added to the record just before it is written
     (`shfit.app.run.run_experiment`'s ``stages``, ``peak_rss_bytes`` and ``estimate``,
     measured up to that moment)."""
+    floor = bare_march_floor(setup)
     for name, img in images.items():
         err, fmap = metrics.image_error(img, images["reference"])
         results[name]["image"] = err
@@ -157,6 +172,7 @@ def stage_write(out: Path, setup: RunSetup, results: dict, images: dict,
                           direction=np.asarray(setup.sun.direction).tolist(),
                           irradiance=np.asarray(setup.sun.irradiance).tolist())),
         image=dict(width=setup.camera.width, height=setup.camera.height),
+        render=floor,
         probes=int(setup.probes.shape[0]),
         methods=results,
         machine=_machine(),
@@ -234,15 +250,19 @@ def _fmt(x, spec):
 
 
 def summary_table(metrics: dict) -> str:
-    """A Markdown table: method, storage, precompute, render, field error, PSNR, FLIP."""
-    rows = ["| method | storage | precompute s | render s | compile s | field rel RMS |"
-            " PSNR dB | FLIP |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    """A Markdown table: method, storage, precompute, render (and as a multiple of the
+    bare march, ``render.bare_march_s``), compile, field error, PSNR, FLIP."""
+    bare = (metrics.get("render") or {}).get("bare_march_s")
+    rows = ["| method | storage | precompute s | render s | x bare march | compile s |"
+            " field rel RMS | PSNR dB | FLIP |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, m in metrics["methods"].items():
         im = m.get("image", {})
+        r = m.get("render_s")
+        times = None if r is None or not bare else r / bare
         rows.append(
             f"| {name} | {format_bytes(m.get('storage_bytes'))}"
-            f" | {_fmt(m.get('precompute_s'), '.2f')} | {_fmt(m.get('render_s'), '.3f')}"
-            f" | {_fmt(m.get('compile_s'), '.2f')}"
+            f" | {_fmt(m.get('precompute_s'), '.2f')} | {_fmt(r, '.3f')}"
+            f" | {_fmt(times, '.2f')} | {_fmt(m.get('compile_s'), '.2f')}"
             f" | {_fmt(m.get('field_rel_rms'), '.4f')} | {_fmt(im.get('psnr_db'), '.2f')}"
             f" | {_fmt(im.get('flip'), '.4f')} |")
     return "\n".join(rows)
