@@ -395,6 +395,39 @@ def block_devices(_name) -> list[str]:
             *table(head, rows, "ll" + "r" * 6), "", source_line("bench_devices", d)]
 
 
+def block_viewer(_name) -> list[str]:
+    """bench_viewer: each method in the page's orbit mode: its data, its agreement with
+    render_image at the run's camera and at unseen ones, and its frame time in software
+    WebGL beside the Python render of the same view, against issue 24's targets."""
+    _path, d = P.result("bench_viewer")
+    if d is None:
+        return missing("bench_viewer")
+    t = d["settings"]["targets"]
+    rows = []
+    for r in d["methods"]:
+        f2, f5 = r["frame"]["256"], r["frame"]["512"]
+        kind = "polynomial (uniforms)" if all(x == "poly" for x in r["terms"]) else (
+            f"grid {r['terms'][0].removeprefix('grid')}"
+            + (f" resampled, rel. RMS {100 * r['resample_rel_rms']:.1f}%" if r["resampled"]
+               else "") + (", downsampled" if r["downsampled"] else ""))
+        rows.append([r["name"], kind, fbytes(r["orbit_bytes"]),
+                     f"{r['run_camera']['flip']:.4f} ({r['run_camera']['max_levels']})",
+                     f"{r['unseen_flip_max']:.4f}",
+                     f"{f2['page_ms']:.0f} ({f2['page_fps']:.2f} fps)",
+                     f"{f2['python_ms']:.0f}", f"{f5['page_ms']:.0f}", f"{f5['python_ms']:.0f}",
+                     reached(f2["page_fps"] >= t["fps_256"]),
+                     reached(r["unseen_flip_max"] <= t["flip"])])
+    head = ["method", "field in the page", "its data", "LDR-FLIP, run's camera (max levels)",
+            "LDR-FLIP, unseen cameras (max)", "page 256² ms", "Python 256² ms",
+            "page 512² ms", "Python 512² ms", f">= {fnum(t['fps_256'])} fps at 256²",
+            f"FLIP <= {fnum(t['flip'])}"]
+    page = d["page"]
+    return [f"Orbit mode in headless Chromium with software WebGL (SwiftShader) on the CPU;"
+            f" the page {fbytes(page['bytes'])} (target <= {fbytes(t['page_bytes'])}"
+            + (f"; {'; '.join(page['notes'])}" if page["notes"] else "") + "):", "",
+            *table(head, rows, "ll" + "r" * 9), "", source_line("bench_viewer", d)]
+
+
 #: The converged-bounce comparison's results against Mitsuba, one per albedo (0.9 and
 #: 0.999 were measured before the sweep interpolated the mean source and are to be
 #: measured again, then listed here: `python -m experiments.mitsuba_allowances
@@ -456,7 +489,7 @@ def block_converged(_name) -> list[str]:
 SOURCES = ("bench_paper", "bench_vs_mitsuba", "bench_render", "bench_speed_error",
            "bench_speed_error_wdas", "bench_speed_error_smoke", "bench_bounces",
            "bench_scale", "bench_devices", "bench_converged", *CONVERGED_MITSUBA,
-           "default_metrics")
+           "default_metrics", "bench_viewer")
 
 #: Block name -> (generator, the results it reads).
 BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
@@ -474,5 +507,6 @@ BLOCKS: dict[str, tuple[Callable[[str], list[str]], tuple[str, ...]]] = {
     "scale": (block_scale, ("bench_scale",)),
     "devices": (block_devices, ("bench_devices",)),
     "converged": (block_converged, ("bench_converged", *CONVERGED_MITSUBA)),
+    "viewer": (block_viewer, ("bench_viewer",)),
     "provenance": (block_provenance, SOURCES),
 }

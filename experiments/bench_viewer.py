@@ -9,7 +9,8 @@ its page is written by `shfit.app.viewer.write_run_viewer`, as ``shfit run`` wri
 
 - the page's **size** (the whole file, and the method's orbit data in it) and whether
   its grids were downsampled to fit (`shfit.app.viewer.orbit.ORBIT_BUDGET_BYTES`);
-- the **frame time** of orbit mode at 256² and 512² (``shfitViewer.benchmark``: draw and
+- the **frame time** of orbit mode at 256² and 512² at the run's camera
+  (``shfitViewer.benchmark``: draw and
   a one-pixel read-back, the median of `FRAMES` frames after one warm-up) in headless
   Chromium with **software WebGL** (SwiftShader through ANGLE, on this machine's CPU
   cores: no GPU), beside the Python render of the same view at the same size
@@ -163,6 +164,7 @@ def main():
         page=dict(bytes=page.stat().st_size, write_s=page_s, notes=orbit["notes"]),
         methods=rows)
     with chromium() as drv:
+        drv.set_script_timeout(900)  # a 512² frame of software WebGL takes seconds
         for entry in orbit["methods"]:
             name = entry["name"]
             mterms = terms[name]
@@ -194,7 +196,10 @@ def main():
             row["unseen_flip_max"] = max(u["flip"] for u in row["unseen"])
             row["frame"] = {}
             for s in SIZES:
-                drv.execute_script(f"window.shfitViewer.set({{size: [{s}, {s}]}})")
+                # the run's own view (the unseen ones above moved the camera)
+                drv.execute_script("window.shfitViewer.set(arguments[0])", dict(
+                    size=[s, s], origin=np.asarray(cam0.origin).tolist(),
+                    target=np.asarray(cam0.target).tolist(), fov=cam0.fov))
                 drv.execute_script("window.shfitViewer.benchmark(1)")
                 ms = [drv.execute_script("return window.shfitViewer.benchmark(1)")
                       for _ in range(FRAMES)]

@@ -1,8 +1,11 @@
-"""A run's transfer images on disk, and a self-contained WebGL2 page that relights them.
+"""A run's transfer images and fields on disk, and a self-contained WebGL2 page that
+relights its view and marches any other.
 
-Three rooms: `shfit.app.viewer.store` (the run directory's transfer images and light:
+Four rooms: `shfit.app.viewer.store` (the run directory's transfer images and light:
 save, load, which methods), `shfit.app.viewer.light` (the page's SH light maths in
-Python: light basis images, the turned light, the added sun's lobe, the background) and
+Python: light basis images, the turned light, the added sun's lobe, the background),
+`shfit.app.viewer.orbit` (orbit mode's data: the density and each method's transfer
+field as grids or polynomial coefficients, `RUN_DIR/orbit/`) and
 `shfit.app.viewer.page` (the page: `write_viewer`, the template fill, the tone map). The
 public surface is `__all__`; docs/design.md has the command line and outputs.
 """
@@ -16,6 +19,11 @@ from .light import rotate_sh_z as rotate_sh_z
 from .light import sun_lobe_radiance as sun_lobe_radiance
 from .light import sun_sh as sun_sh
 from .light import vmf_legendre as vmf_legendre
+from .orbit import ORBIT_DIR as ORBIT_DIR
+from .orbit import load_orbit_method as load_orbit_method
+from .orbit import load_orbit_volume as load_orbit_volume
+from .orbit import orbit_methods as orbit_methods
+from .orbit import save_orbit as save_orbit
 from .page import ENV_MAX_HEIGHT as ENV_MAX_HEIGHT
 from .page import VIEWER_FILE as VIEWER_FILE
 from .page import tonemap as tonemap
@@ -64,4 +72,9 @@ __all__ = [
     "ENV_MAX_HEIGHT",
     "viewer_html",
     "write_viewer",
+    "ORBIT_DIR",
+    "save_orbit",
+    "load_orbit_volume",
+    "load_orbit_method",
+    "orbit_methods",
 ]
