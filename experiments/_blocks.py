@@ -414,18 +414,20 @@ def block_viewer(_name) -> list[str]:
                      f"{r['run_camera']['flip']:.4f} ({r['run_camera']['max_levels']})",
                      f"{r['unseen_flip_max']:.4f}",
                      f"{f2['page_ms']:.0f} ({f2['page_fps']:.2f} fps)",
-                     f"{f2['python_ms']:.0f}", f"{f5['page_ms']:.0f}", f"{f5['python_ms']:.0f}",
+                     fnum(f2.get("page_bare_ms"), ".0f"), f"{f2['python_ms']:.0f}",
+                     fnum(f2.get("python_bare_ms"), ".0f"), f"{f5['page_ms']:.0f}",
+                     f"{f5['python_ms']:.0f}",
                      reached(f2["page_fps"] >= t["fps_256"]),
                      reached(r["unseen_flip_max"] <= t["flip"])])
     head = ["method", "field in the page", "its data", "LDR-FLIP, run's camera (max levels)",
-            "LDR-FLIP, unseen cameras (max)", "page 256² ms", "Python 256² ms",
-            "page 512² ms", "Python 512² ms", f">= {fnum(t['fps_256'])} fps at 256²",
+            "LDR-FLIP, unseen cameras (max)", "page 256² ms", "its bare march ms",
+            "Python 256² ms", "its bare march ms", "page 512² ms", "Python 512² ms", f">= {fnum(t['fps_256'])} fps at 256²",
             f"FLIP <= {fnum(t['flip'])}"]
     page = d["page"]
     return [f"Orbit mode in headless Chromium with software WebGL (SwiftShader) on the CPU;"
             f" the page {fbytes(page['bytes'])} (target <= {fbytes(t['page_bytes'])}"
             + (f"; {'; '.join(page['notes'])}" if page["notes"] else "") + "):", "",
-            *table(head, rows, "ll" + "r" * 9), "", source_line("bench_viewer", d)]
+            *table(head, rows, "ll" + "r" * 11), "", source_line("bench_viewer", d)]
 
 
 #: The converged-bounce comparison's results against Mitsuba, one per albedo (0.9 and

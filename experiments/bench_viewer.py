@@ -15,7 +15,9 @@ its page is written by `shfit.app.viewer.write_run_viewer`, as ``shfit run`` wri
   Chromium with **software WebGL** (SwiftShader through ANGLE, on this machine's CPU
   cores: no GPU), beside the Python render of the same view at the same size
   (`shfit.render.image.render_image` of each of the method's terms, compiled: the
-  median of `experiments._timing.REPEATS` calls, compile time apart);
+  median of `experiments._timing.REPEATS` calls, compile time apart), and the floor of
+  each: the page's march of the density alone (``benchmark(n, {bare: true})``) and
+  `shfit.render.image.bare_march`;
 - the **image agreement**: the page's snapshot (``shfitViewer.snapshot``) against the
   tone-mapped `render_image` sum, in LDR-FLIP (`shfit.core.metrics.flip_ldr`) and the
   largest 8-bit difference, at the run's camera (96², as its PNGs) and at
@@ -126,6 +128,7 @@ def main():
     from shfit.app.viewer.orbit import ORBIT_BUDGET_BYTES, ORBIT_KEY
     from shfit.core.camera import Camera
     from shfit.core.metrics import flip_ldr
+    from shfit.render.image import bare_march
 
     from ._common import finish_facts, log, machine_facts, results_path, timed, write_json
 
@@ -203,21 +206,27 @@ def main():
                 drv.execute_script("window.shfitViewer.benchmark(1)")
                 ms = [drv.execute_script("return window.shfitViewer.benchmark(1)")
                       for _ in range(FRAMES)]
+                bare = [drv.execute_script("return window.shfitViewer.benchmark(1,"
+                                           " {bare: true})") for _ in range(FRAMES)]
                 cam = Camera(cam0.origin, cam0.target, fov=cam0.fov, width=s, height=s)
                 py = timed(lambda cam=cam, mt=mterms: _python_image(setup, mt, cam))
+                py_bare = timed(lambda cam=cam: bare_march(setup.volume, cam,
+                                                           **setup.render_kw))
                 row["frame"][str(s)] = dict(
                     page_ms=statistics.median(ms), page_ms_min=min(ms),
                     page_ms_max=max(ms),
                     page_fps=1000.0 / statistics.median(ms), python_ms=1000 * py.median_s,
                     python_ms_min=1000 * py.min_s, python_ms_max=1000 * py.max_s,
-                    python_compile_s=py.compile_s)
+                    python_compile_s=py.compile_s, page_bare_ms=statistics.median(bare),
+                    python_bare_ms=1000 * py_bare.median_s)
             rows.append(row)
             f256 = row["frame"]["256"]
             log(f"{name:8s} {'/'.join(row['terms']):34s} run cam FLIP"
                 f" {row['run_camera']['flip']:.4f} (max {row['run_camera']['max_levels']}"
                 f" levels), unseen FLIP <= {row['unseen_flip_max']:.4f}; 256²: page"
-                f" {f256['page_ms']:.0f} ms ({f256['page_fps']:.2f} fps), python"
-                f" {f256['python_ms']:.0f} ms; 512²: page {row['frame']['512']['page_ms']:.0f}"
+                f" {f256['page_ms']:.0f} ms ({f256['page_fps']:.2f} fps; bare march"
+                f" {f256['page_bare_ms']:.0f}), python {f256['python_ms']:.0f} ms (bare"
+                f" {f256['python_bare_ms']:.0f}); 512²: page {row['frame']['512']['page_ms']:.0f}"
                 f" ms, python {row['frame']['512']['python_ms']:.0f} ms")
             write_json(results_path("bench_viewer", args.quick), dict(
                 result, machine=finish_facts(facts)))

@@ -335,6 +335,9 @@ def test_orbit_controls_and_mouse(orbit_run, browser):
 
     _open(browser, orbit_run["page"], method="dense", **_view(RUN_CAM))
     base = _snapshot(browser).astype(int)
+    # the benchmark's bare march (the floor) leaves the view as it was
+    assert browser.execute_script("return window.shfitViewer.benchmark(1, {bare: true})") > 0
+    assert np.array_equal(_snapshot(browser).astype(int), base)
     browser.execute_script("window.shfitViewer.set({directSun: 0})")
     assert (np.abs(_snapshot(browser).astype(int) - base) > ORBIT_LSB).mean() > 0.05
     browser.execute_script("window.shfitViewer.set({directSun: 1, sunElevationDeg: 20,"
