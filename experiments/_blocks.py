@@ -195,10 +195,13 @@ def block_default_run(_name) -> list[str]:
         return ["(no results: `docs/default_metrics.json` is absent; made by "
                 "`python -m experiments.report --record-default`.)"]
     rows = []
+    bare = (d.get("render") or {}).get("bare_march_s")
     for k, m in d["methods"].items():
         im = m.get("image", {})
+        r = m.get("render_s")
         rows.append([k, fbytes(m.get("storage_bytes")), fnum(m.get("precompute_s"), ".2f"),
-                     fnum(m.get("render_s"), ".3f"), fnum(m.get("compile_s"), ".2f"),
+                     fnum(r, ".3f"), fnum(None if r is None or not bare else r / bare, ".2f"),
+                     fnum(m.get("compile_s"), ".2f"),
                      fnum(m.get("field_rel_rms"), ".4f"),
                      fnum(im.get("psnr_db"), ".2f", none="inf"), fnum(im.get("flip"), ".4f")])
     s, img, lt = d["scene"], d["image"], d.get("lighting") or {}
@@ -218,9 +221,11 @@ def block_default_run(_name) -> list[str]:
            + f"; {fnum(d.get('wall_s'), '.0f')} s wall; times are CPU wall seconds.")
     return [f"{s['name']} {'x'.join(map(str, s['shape']))}, {img['width']}x{img['height']}, "
             f"{d.get('sh_bands')} SH bands" + (", " + ", ".join(light) if light else "")
-            + "; render times exclude compilation, FLIP is HDR-FLIP against the reference:",
-            "", *table(["method", "storage", "precompute s", "render s", "compile s",
-                        "field rel RMS", "PSNR dB", "FLIP"], rows), "", src]
+            + "; render times exclude compilation"
+            + (f" (x bare march: over the same march with no field, {bare:.3f} s)" if bare
+               else "") + ", FLIP is HDR-FLIP against the reference:",
+            "", *table(["method", "storage", "precompute s", "render s", "x bare march",
+                        "compile s", "field rel RMS", "PSNR dB", "FLIP"], rows), "", src]
 
 
 # --------------------------------------------------------------------------------------

@@ -317,6 +317,22 @@ def test_orbit_page_equals_render_image(orbit_run, browser, cam, method):
     assert (want > 30).mean() > 0.2  # the cloud fills the view: not a blank comparison
 
 
+def test_orbit_phase_table_equals_per_pixel(orbit_run, browser):
+    """The rays' effective light interpolated from the per-frame table (every
+    `LP_STRIDE` = 4 pixels) against each pixel's own (``phase=pixel``, the fallback
+    without float render targets): within one 8-bit level, and both within `ORBIT_LSB`
+    of `render_image` at the unseen camera."""
+    shots = []
+    for extra in ({}, {"phase": "pixel"}):
+        state = _open(browser, orbit_run["page"], method="dense", **_view(NEW_CAM), **extra)
+        assert state == {"ready": True, "error": None}
+        browser.execute_script("window.shfitViewer.set({background: 'env'})")
+        shots.append(_snapshot(browser).astype(int))
+    assert np.abs(shots[0] - shots[1]).max() <= 1
+    want = _python_image(orbit_run, "dense", *NEW_CAM)
+    assert np.abs(shots[1] - want).max() <= ORBIT_LSB
+
+
 def test_orbit_page_resampled_field(orbit_run, browser):
     """A local partition of unity, resampled: within `RESAMPLED_FLIP` of the field's
     own `render_image` at an unseen camera, and the page states the resampling."""
