@@ -426,8 +426,8 @@ def block_viewer(_name) -> list[str]:
                      reached(r["unseen_flip_max"] <= t["flip"])])
     head = ["method", "field in the page", "its data", "LDR-FLIP, run's camera (max levels)",
             "LDR-FLIP, unseen cameras (max)", "page 256² ms", "its bare march ms",
-            "Python 256² ms", "its bare march ms", "page 512² ms", "Python 512² ms", f">= {fnum(t['fps_256'])} fps at 256²",
-            f"FLIP <= {fnum(t['flip'])}"]
+            "Python 256² ms", "its bare march ms", "page 512² ms", "Python 512² ms",
+            f">= {fnum(t['fps_256'])} fps at 256²", f"FLIP <= {fnum(t['flip'])}"]
     page = d["page"]
     return [f"Orbit mode in headless Chromium with software WebGL (SwiftShader) on the CPU;"
             f" the page {fbytes(page['bytes'])} (target <= {fbytes(t['page_bytes'])}"
