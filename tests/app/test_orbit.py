@@ -224,13 +224,11 @@ def test_budget_halves_the_grids(orbit_run):
     vol = ob.load_orbit_volume(run)
     methods = [ob.load_orbit_method(run, "dense", BANDS**2)]
     light = viewer.load_light(run)
-    from shfit.app.viewer.page import _f16_b64
-
-    block, notes = ob.orbit_payload(vol, methods, light, _f16_b64, budget=15_000)
+    block, notes = ob.orbit_payload(vol, methods, light, budget=15_000)
     assert notes and "downsampled" in notes[0]
     assert block["methods"][0]["terms"][0]["shape"] == [4, 4, 4] and "dense" in notes[0]
     assert block["notes"] == notes
-    full, none = ob.orbit_payload(vol, methods, light, _f16_b64)
+    full, none = ob.orbit_payload(vol, methods, light)
     assert none == [] and full["methods"][0]["terms"][0]["shape"] == [8, 8, 8]
 
 

@@ -463,10 +463,13 @@ def phase_tensor(g: float, bands: int) -> np.ndarray:
     return 4 * math.pi * G * gp[None, None, :]
 
 
-def orbit_payload(volume: OrbitVolume, methods: list, light, f16_b64, *,
+def orbit_payload(volume: OrbitVolume, methods: list, light, *,
                   budget: int = ORBIT_BUDGET_BYTES) -> tuple[dict, list[str]]:
     """The page's ``orbit`` block and the notices it raised (grids downsampled to fit
-    ``budget``). ``f16_b64(array, where, scale=...)`` is the page's float16 encoder."""
+    ``budget``), encoded as the page's other data (float16 base64, each array scaled by
+    a power of two)."""
+    from .page import _f16_b64 as f16_b64
+
     notes = []
     rho = np.asarray(volume.density, np.float32)
     terms = [[t.grid for t in m.terms] for m in methods]  # None for a polynomial

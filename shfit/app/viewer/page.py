@@ -257,7 +257,7 @@ def viewer_html(images: dict, light, *, metrics: dict | None = None,
                    orbit=None)
     if orbit is not None:
         vol, oms = orbit
-        payload["orbit"], raised = orbit_payload(vol, oms, light, _f16_b64)
+        payload["orbit"], raised = orbit_payload(vol, oms, light)
         if notes is not None:
             notes.extend(raised)
     return _fill_template(title, payload)
