@@ -18,6 +18,7 @@ marched once per camera and the residual is a matrix product of the fit.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 
@@ -50,6 +51,7 @@ __all__ = [
     "refine_samples",
     "probe_residuals",
     "poly_basis_size",
+    "pointwise",
 ]
 
 
@@ -75,6 +77,58 @@ REFINE_RIDGE = 1e-6
 #: Fraction of the extent kept between the initial points and the bbox faces before
 #: the logit reparametrisation (a point on a face would have an infinite logit).
 _FACE_MARGIN = 1e-4
+
+
+def pointwise(f):
+    """``f`` (``points (n, 3) -> (n, ...)``, row ``i`` a function of ``points[i]`` alone,
+    as the transfer at a sample is of that sample's position) with a forward-mode rule
+    that uses it: the Jacobian is block-diagonal, ``n`` blocks of ``(..., 3)``, so
+    three tangents (every point moved along one axis at once, `jax.linearize` and a
+    `jax.vmap` of its linear map) give all of it, and any tangent ``dp`` maps to
+    ``Σ_a J_a dp[:, a]``. A dense Jacobian of the positions (``optx.least_squares``'
+    ``jacfwd``) then costs 3 linearised evaluations of ``f``, not ``3n``; reverse mode
+    transposes the same linear map. Values ``f`` closes over (the volume, traced under
+    ``jit``) keep their own derivative (a plain JVP, only where their tangent is not
+    zero). Wrong (silently) for an ``f`` whose rows couple points."""
+
+    def g(points):
+        f_conv, consts = jax.closure_convert(f, points)
+        return _pointwise(f_conv, points, *consts)
+
+    return g
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _pointwise(f, points, *consts):
+    return f(points, *consts)
+
+
+def _pointwise_jvp(f, primals, tangents):
+    from jax.custom_derivatives import SymbolicZero
+
+    p, *consts = primals
+    dp, *dconsts = tangents
+    out, lin = jax.linearize(lambda q: f(q, *consts), p)
+    t = jnp.zeros_like(out)
+    if not isinstance(dp, SymbolicZero):
+        axes = jnp.eye(3, dtype=p.dtype)[:, None, :] * jnp.ones_like(p)[None]  # (3, n, 3)
+        jac = jax.vmap(lin)(axes)  # (3, n, ...): d row_i / d p_i along each axis
+        lead = (p.shape[0],) + (1,) * (jac.ndim - 2)
+        t = sum(jac[a] * dp[:, a].reshape(lead) for a in range(3))
+    moved = [i for i, dc in enumerate(dconsts) if not isinstance(dc, SymbolicZero)]
+    if moved:
+        def of_consts(*cs):
+            full = list(consts)
+            for i, c in zip(moved, cs, strict=True):
+                full[i] = c
+            return f(p, *full)
+
+        _, tc = jax.jvp(of_consts, [consts[i] for i in moved], [dconsts[i] for i in moved])
+        t = t + tc
+    return out, t
+
+
+_pointwise.defjvp(_pointwise_jvp, symbolic_zeros=True)
 
 
 def _to_unit(points, lo, hi):
@@ -105,6 +159,8 @@ class _RefineProblem(eqx.Module):
     n_steps: int = eqx.field(static=True)
     ridge: float = eqx.field(static=True)
     march_kw: tuple = eqx.field(static=True)
+    #: the transfer differentiated point by point (`pointwise`), or by plain forward mode
+    pointwise_jacobian: bool = eqx.field(static=True, default=True)
     # image objective (None for "probes"): A_img (pixels, m), light (K, 3), albedo (3,),
     # target (pixels, 3)
     a_img: Array | None = None
@@ -113,9 +169,15 @@ class _RefineProblem(eqx.Module):
     target: Array | None = None
 
     def transfer(self, points):
-        return transfer_at(self.volume, points, self.bands, directions=self.directions,
-                           rule=self.rule, step=self.step, max_steps=self.n_steps,
-                           **dict(self.march_kw))
+        """The exact SH at ``points`` (`transfer_at`), differentiated point by point
+        (`pointwise`): its Jacobian in the positions is block-diagonal."""
+
+        def exact(p):
+            return transfer_at(self.volume, p, self.bands, directions=self.directions,
+                               rule=self.rule, step=self.step, max_steps=self.n_steps,
+                               **dict(self.march_kw))
+
+        return pointwise(exact)(points) if self.pointwise_jacobian else exact(points)
 
     def residuals(self, points):
         """``(P*K,)`` scaled residuals at sample positions ``points`` ``(n, 3)``: the
@@ -235,7 +297,8 @@ def _eval_residuals(problem: _RefineProblem, points):
 
 def _make_problem(volume: Volume, probes, probe_values, *, bands: int, degree: int,
                   ridge: float, transfer_kw: dict | None, dtype,
-                  image: ImageTarget | None = None) -> _RefineProblem:
+                  image: ImageTarget | None = None,
+                  pointwise_jacobian: bool = True) -> _RefineProblem:
     tkw = dict(transfer_kw or {})
     unknown = set(tkw) - {"directions", "step", "rule", "chunk", "block"}
     if unknown:
@@ -279,7 +342,7 @@ def _make_problem(volume: Volume, probes, probe_values, *, bands: int, degree: i
         lo=jnp.asarray(lo, dtype), hi=jnp.asarray(hi, dtype), bands=int(bands),
         degree=int(degree), directions=int(tkw.get("directions", DEFAULT_DIRECTIONS)),
         rule=str(tkw.get("rule", "fibonacci")), n_steps=n_steps, ridge=float(ridge),
-        march_kw=march_kw)
+        march_kw=march_kw, pointwise_jacobian=bool(pointwise_jacobian))
 
 
 def probe_residuals(points: Float[Array, "n 3"], volume: Volume,
@@ -367,7 +430,8 @@ def refine_samples(volume: Volume, points: Float[Array, "n 3"],
                    method: str = "lm", max_steps: int = 20, rtol: float = 1e-4,
                    atol: float = 1e-6, ridge: float = REFINE_RIDGE,
                    transfer_kw: dict | None = None, objective: str = "probes",
-                   image: ImageTarget | None = None) -> RefineResult:
+                   image: ImageTarget | None = None,
+                   pointwise_jacobian: bool = True) -> RefineResult:
     """Move samples to lower the fit error on the probes (optimistix).
 
     Parameters are ``u`` ``(n, 3)`` with ``points = bbox_min + extent * sigmoid(u)``,
@@ -376,8 +440,9 @@ def refine_samples(volume: Volume, points: Float[Array, "n 3"],
     normal equations). ``method="lm"`` runs ``optx.least_squares`` with
     ``optx.LevenbergMarquardt``, ``"gauss_newton"`` with ``optx.GaussNewton``,
     ``"bfgs"`` runs ``optx.minimise`` of ``0.5 |r|^2`` with ``optx.BFGS``; all with
-    ``throw=False``. The Jacobian is ``(P*K) x (3n)`` and is formed by forward mode
-    (``3n`` JVPs of `transfer_at`), so keep ``n``, ``directions`` and ``P`` small.
+    ``throw=False``. The Jacobian is ``(P*K) x (3n)``, formed by forward mode; the
+    transfer's part of it is block-diagonal (`pointwise`: 3 linearised marches, not
+    ``3n``), the fit's and the residual's are small dense products.
 
     Refinement never makes the error worse: when the solver's end point has a larger
     error than the start (or is not finite), the initial points are returned with
@@ -397,6 +462,9 @@ def refine_samples(volume: Volume, points: Float[Array, "n 3"],
             against ``image``, an `image_target` of the fit's ``degree``; ``probes``
             and ``probe_values`` are then ignored and may be None).
         image: the `ImageTarget` of ``objective="image"``.
+        pointwise_jacobian: differentiate the transfer point by point (`pointwise`, the
+            default: 3 linearised marches per Jacobian); False forms it by plain
+            forward mode (``3n``: the comparison of ``experiments/bench_refine_speed.py``).
 
     Returns:
         `RefineResult`.
@@ -432,7 +500,8 @@ def refine_samples(volume: Volume, points: Float[Array, "n 3"],
                              f" {(probes.shape[0], bands * bands)}; got {probe_values.shape}")
     lo, hi = _box(volume)
     problem = _make_problem(volume, probes, probe_values, bands=bands, degree=degree,
-                            ridge=ridge, transfer_kw=transfer_kw, dtype=dt, image=image)
+                            ridge=ridge, transfer_kw=transfer_kw, dtype=dt, image=image,
+                            pointwise_jacobian=pointwise_jacobian)
 
     def err(x):
         r = np.asarray(_eval_residuals(problem, x), np.float64)

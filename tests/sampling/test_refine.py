@@ -1,7 +1,8 @@
 """Refinement of sample positions (shfit.sampling.refine): it never returns a worse error (a
 worse solver end point gives the initial points back); it improves a small case; the
 reported error is that of the returned points; the gradient of the residuals matches
-central finite differences in float64; bad input gets a ValueError.
+central finite differences in float64; the point-by-point Jacobian rule equals the dense
+Jacobian; bad input gets a ValueError.
 """
 
 from __future__ import annotations
@@ -95,6 +96,38 @@ def test_refine_gradient_matches_finite_differences(x64):
         fd = (float(loss(pts + e)) - float(loss(pts - e))) / (2 * h)
         assert abs(g[i, a] - fd) <= FD_RTOL * max(abs(fd), 1e-3 * np.abs(g).max()), \
             (i, a, g[i, a], fd)
+
+
+def test_pointwise_jacobian_is_the_dense_one(x64):
+    """`refine.pointwise`'s three-tangent rule gives `transfer_at`'s full Jacobian in the
+    positions, forward and reverse (float64: equal to round-off, 1e-12 of its largest
+    entry), and zero between different samples (it is block-diagonal)."""
+    v, pts, _, _, tkw = _tiny_problem(jnp.float64)
+
+    def f(p):
+        return shfit.transfer_at(v, p, 2, **tkw)
+
+    dense = np.asarray(jax.jacfwd(f)(pts))  # (n, K, n, 3)
+    tol = 1e-12 * np.abs(dense).max()
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(R.pointwise(f))(pts)), dense, atol=tol)
+    np.testing.assert_allclose(np.asarray(jax.jacrev(R.pointwise(f))(pts)), dense, atol=tol)
+    off = dense.copy()
+    for i in range(pts.shape[0]):
+        off[i, :, i] = 0.0
+    assert np.abs(off).max() == 0.0 and np.abs(dense).max() > 0
+
+    # a value the function closes over keeps its own derivative (here the extinction
+    # scale, traced under jit)
+    def at_scale(s, wrap):
+        vs = Volume(v.density, v.bbox_min, v.bbox_max, s)
+        g = (lambda p: shfit.transfer_at(vs, p, 2, **tkw))
+        return (R.pointwise(g) if wrap else g)(pts)
+
+    s0 = jnp.asarray(float(v.sigma_scale), jnp.float64)
+    d_plain = np.asarray(jax.jit(jax.jacfwd(lambda s: at_scale(s, False)))(s0))
+    d_wrapped = np.asarray(jax.jit(jax.jacfwd(lambda s: at_scale(s, True)))(s0))
+    np.testing.assert_allclose(d_wrapped, d_plain, atol=1e-12 * np.abs(d_plain).max())
+    assert np.abs(d_plain).max() > 0
 
 
 @pytest.mark.parametrize("n_points, kw, match", [
