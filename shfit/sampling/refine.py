@@ -37,7 +37,12 @@ from shfit.fields.poly import fit_polynomial_in_box, num_terms, poly_basis
 from shfit.render.transfer import packed_transfer_images
 from shfit.sampling.placement import check_count, check_volume
 from shfit.scene.phase import effective_light, phase_light
-from shfit.transport.visibility import DEFAULT_DIRECTIONS, default_step, transfer_at
+from shfit.transport.visibility import (
+    DEFAULT_DIRECTIONS,
+    default_step,
+    transfer_at,
+    transfer_forward,
+)
 
 __all__ = [
     "REFINE_METHODS",
@@ -79,7 +84,7 @@ REFINE_RIDGE = 1e-6
 _FACE_MARGIN = 1e-4
 
 
-def pointwise(f):
+def pointwise(f, forward=None):
     """``f`` (``points (n, 3) -> (n, ...)``, row ``i`` a function of ``points[i]`` alone,
     as the transfer at a sample is of that sample's position) with a forward-mode rule
     that uses it: the Jacobian is block-diagonal, ``n`` blocks of ``(..., 3)``, so
@@ -87,32 +92,48 @@ def pointwise(f):
     `jax.vmap` of its linear map) give all of it, and any tangent ``dp`` maps to
     ``Σ_a J_a dp[:, a]``. A dense Jacobian of the positions (``optx.least_squares``'
     ``jacfwd``) then costs 3 linearised evaluations of ``f``, not ``3n``; reverse mode
-    transposes the same linear map. Values ``f`` closes over (the volume, traced under
-    ``jit``) keep their own derivative (a plain JVP, only where their tangent is not
-    zero). Wrong (silently) for an ``f`` whose rows couple points."""
+    transposes the same linear map. ``forward`` (default ``f``): a function of the same
+    values whose ``jax.jvp`` gives the tangents (`shfit.transport.visibility.
+    transfer_forward`: the fast march's own forward mode). Values ``f`` closes over (the
+    volume, traced under ``jit``) keep their own derivative (a plain JVP of ``f``, only
+    where their tangent is not zero). Wrong (silently) for an ``f`` whose rows couple
+    points."""
 
     def g(points):
-        f_conv, consts = jax.closure_convert(f, points)
-        return _pointwise(f_conv, points, *consts)
+        fc, c1 = jax.closure_convert(f, points)
+        if forward is None:
+            return _pointwise(fc, None, len(c1), points, *c1)
+        gc, c2 = jax.closure_convert(forward, points)
+        return _pointwise(fc, gc, len(c1), points, *c1, *c2)
 
     return g
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _pointwise(f, points, *consts):
-    return f(points, *consts)
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2))
+def _pointwise(f, forward, n_f, points, *consts):
+    return f(points, *consts[:n_f])
 
 
-def _pointwise_jvp(f, primals, tangents):
+def _pointwise_jvp(f_conv, forward, n_f, primals, tangents):
     from jax.custom_derivatives import SymbolicZero
 
-    p, *consts = primals
-    dp, *dconsts = tangents
-    out, lin = jax.linearize(lambda q: f(q, *consts), p)
+    p, *all_consts = primals
+    consts, fconsts = all_consts[:n_f], all_consts[n_f:]
+    dp, *dall = tangents
+    dconsts = dall[:n_f]  # the forward function's own constants: no derivative of theirs
+
+    def f(q, *cs):
+        return f_conv(q, *cs)
+
+    def tangent_fn(q):
+        return f(q, *consts) if forward is None else forward(q, *fconsts)
+
+    out = f(p, *consts)
     t = jnp.zeros_like(out)
     if not isinstance(dp, SymbolicZero):
         axes = jnp.eye(3, dtype=p.dtype)[:, None, :] * jnp.ones_like(p)[None]  # (3, n, 3)
-        jac = jax.vmap(lin)(axes)  # (3, n, ...): d row_i / d p_i along each axis
+        # d row_i / d p_i along each axis: (3, n, ...), by the forward function's JVP
+        jac = jax.vmap(lambda a: jax.jvp(tangent_fn, (p,), (a,))[1])(axes)
         lead = (p.shape[0],) + (1,) * (jac.ndim - 2)
         t = sum(jac[a] * dp[:, a].reshape(lead) for a in range(3))
     moved = [i for i, dc in enumerate(dconsts) if not isinstance(dc, SymbolicZero)]
@@ -177,7 +198,11 @@ class _RefineProblem(eqx.Module):
                                rule=self.rule, step=self.step, max_steps=self.n_steps,
                                **dict(self.march_kw))
 
-        return pointwise(exact)(points) if self.pointwise_jacobian else exact(points)
+        def fast(p):  # the tangents: forward mode of the fast march itself
+            return transfer_forward(self.volume, p, self.bands, directions=self.directions,
+                                    rule=self.rule, step=self.step, **dict(self.march_kw))
+
+        return pointwise(exact, fast)(points) if self.pointwise_jacobian else exact(points)
 
     def residuals(self, points):
         """``(P*K,)`` scaled residuals at sample positions ``points`` ``(n, 3)``: the

@@ -91,6 +91,7 @@ from shfit.core.volume import (  # the step rule and the march's lookup kernel a
 
 __all__ = [
     "transfer_at",
+    "transfer_forward",
     "transmittance",
     "plain_transmittance",
     "num_steps",
@@ -600,6 +601,28 @@ def transfer_at(volume: Volume, points: Float[Array, "n 3"], bands: int, *,
     out = _transfer_jit(volume, pad_rows(points, bucket(n, kw["chunk"])), dirs, w, bands=bands,
                         **kw)
     return out if out.shape[0] == n else out[:n]
+
+
+def transfer_forward(volume: Volume, points: Float[Array, "n 3"], bands: int, *,
+                     directions: int = DEFAULT_DIRECTIONS, step: float | None = None,
+                     rule: str = "fibonacci", chunk: int = DEFAULT_CHUNK,
+                     block: int = DEFAULT_BLOCK) -> Float[Array, "n K"]:
+    """`transfer_at`'s values by the fast march *without* its custom JVP: ``jax.jvp``
+    then differentiates the lane pool itself (forward mode through its ``while_loop``,
+    early termination and empty-space skipping kept), several times cheaper than the
+    plain full-box march `transfer_at` differentiates by, and equal to it but where a
+    ray was terminated (``V < exp(-cutoff)`` there: the plain march's ``-V dτ``
+    against 0). Forward mode only (``jax.grad`` of it fails on the ``while_loop``):
+    what `shfit.sampling.refine.pointwise` takes its tangents from."""
+    points = _check_points(points, volume, "transfer_forward")
+    bands = check_int(bands, "bands", "transfer_forward")
+    dirs, w = sphere_rule(check_int(directions, "directions", "transfer_forward"), rule,
+                          points.dtype)
+    h = default_step(volume, step, who="transfer_forward")
+    cut, skip = _march_args(points, None, True)
+    Yw = sh_basis(dirs, bands) * w[:, None]
+    tau = _tau_fast_impl(volume, points, dirs, h, int(chunk), int(block), cut, skip)
+    return jnp.exp(-tau) @ Yw
 
 
 def count_lookups(volume: Volume, points, dirs, *, step: float | None = None) -> int:

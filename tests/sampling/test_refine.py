@@ -116,6 +116,17 @@ def test_pointwise_jacobian_is_the_dense_one(x64):
         off[i, :, i] = 0.0
     assert np.abs(off).max() == 0.0 and np.abs(dense).max() > 0
 
+    # the tangents from the fast march's own forward mode (transfer_forward, as the
+    # refinement takes them): the same Jacobian but where a ray was terminated
+    # (V < exp(-cutoff), 1e-30 in float64 here: none on this blob), so to round-off
+    def fast(p):
+        return shfit.transport.visibility.transfer_forward(v, p, 2, **tkw)
+
+    np.testing.assert_allclose(np.asarray(jax.jacfwd(R.pointwise(f, fast))(pts)), dense,
+                               atol=1e-9 * np.abs(dense).max())
+    np.testing.assert_allclose(np.asarray(jax.jacrev(R.pointwise(f, fast))(pts)), dense,
+                               atol=1e-9 * np.abs(dense).max())
+
     # a value the function closes over keeps its own derivative (here the extinction
     # scale, traced under jit)
     def at_scale(s, wrap):
