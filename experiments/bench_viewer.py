@@ -122,18 +122,15 @@ def main():
     ap.add_argument("--quick", action="store_true", help="smoke run (< 2 min)")
     args = ap.parse_args()
 
-    import sys
-
     from shfit.app.viewer import tonemap, write_run_viewer
+    from shfit.app.viewer.browser import available
+    from shfit.app.viewer.browser import headless_chromium as chromium
     from shfit.app.viewer.orbit import ORBIT_BUDGET_BYTES, ORBIT_KEY
     from shfit.core.camera import Camera
     from shfit.core.metrics import flip_ldr
     from shfit.render.image import bare_march
 
     from ._common import finish_facts, log, machine_facts, results_path, timed, write_json
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from helpers import available, chromium  # the suite's headless Chromium (SwiftShader)
 
     if not available():
         raise SystemExit("bench_viewer: needs chromium, chromedriver and selenium"

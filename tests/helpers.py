@@ -45,8 +45,6 @@ import base64
 import dataclasses
 import functools
 import os
-import shutil
-import tempfile
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
@@ -307,45 +305,24 @@ def np_trilinear(grid, lo, hi, points, outside_zero=True):
     return out
 
 
-# --- headless Chromium (the viewer tests) --------------------------------------
+# --- headless Chromium (the viewer tests): shfit.app.viewer.browser, or a skip ------
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMEDRIVER = "/usr/bin/chromedriver"
-#: Software WebGL2 (SwiftShader through ANGLE), no network, a throw-away profile.
-FLAGS = ("--headless=new", "--no-sandbox", "--use-angle=swiftshader",
-         "--enable-unsafe-swiftshader", "--disable-background-networking",
-         "--disable-component-update", "--no-first-run", "--window-size=1280,900")
-
-
-def available() -> bool:
-    """Whether chromium, chromedriver and selenium are all there."""
-    import importlib.util
-
-    return (os.access(CHROMIUM, os.X_OK) and os.access(CHROMEDRIVER, os.X_OK)
-            and importlib.util.find_spec("selenium") is not None)
+from shfit.app.viewer.browser import CHROMEDRIVER, CHROMIUM  # noqa: E402
+from shfit.app.viewer.browser import available as available  # noqa: E402,F401 - re-exported
 
 
 @contextmanager
 def chromium():
-    """A selenium Chrome driver on the system chromium (or a pytest skip)."""
+    """A selenium Chrome driver on the system chromium (`shfit.app.viewer.browser`), or
+    a pytest skip where chromium, chromedriver or selenium is absent."""
     if not (os.access(CHROMIUM, os.X_OK) and os.access(CHROMEDRIVER, os.X_OK)):
         pytest.skip(f"no {CHROMIUM} / {CHROMEDRIVER} (Debian: apt install chromium"
                     " chromium-driver)")
-    webdriver = pytest.importorskip("selenium.webdriver")
-    from selenium.webdriver.chrome.service import Service
+    pytest.importorskip("selenium.webdriver")
+    from shfit.app.viewer.browser import headless_chromium
 
-    os.environ["SE_OFFLINE"] = "true"  # selenium-manager must never download anything
-    profile = tempfile.mkdtemp(prefix="shfit-chromium-")
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for a in (*FLAGS, f"--user-data-dir={profile}"):
-        opts.add_argument(a)
-    drv = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-    try:
+    with headless_chromium() as drv:
         yield drv
-    finally:
-        drv.quit()
-        shutil.rmtree(profile, ignore_errors=True)
 
 
 def open_page(drv, path: Path) -> dict:
