@@ -5,7 +5,7 @@ Five rooms: `shfit.app.viewer.store` (the run directory's transfer images and li
 save, load, which methods), `shfit.app.viewer.light` (the page's SH light maths in
 Python: light basis images, the turned light, the added sun's lobe, the background),
 `shfit.app.viewer.orbit` (orbit mode's data: the density and each method's transfer
-field as grids or polynomial coefficients, `RUN_DIR/orbit/`) and
+field as grids or polynomial coefficients, `RUN_DIR/orbit/`),
 `shfit.app.viewer.page` (the page: `write_viewer`, the template fill, the tone map) and
 `shfit.app.viewer.browser` (headless Chromium to open it: tests, benchmarks, scripts). The
 public surface is `__all__`; docs/design.md has the command line and outputs.
